@@ -126,5 +126,5 @@ class Conditions:
             if bad.any():
                 agent, col = map(int, np.argwhere(bad)[0])
                 name = layout.column_names[field][col]
-                raise ValueError(f"conditions.{field}[{agent}, {col}] ({name!r}) = {v[agent, col]!r} is outside "
+                raise ValueError(f"conditions.{field}[{agent}, {col}] ({name!r}) = {v[agent, col]:.6g} is outside "
                                  f"its valid range [{lo[col]}, {hi[col]}]")
