@@ -239,6 +239,7 @@ def test_weakness_scales_isometric_force_exactly(spec, sim4, layout):
     # Identical pose and rest for every agent (weakness changes no geometry), activation 1.
     _set_pose(sim, _moderate_pose(spec, np.random.default_rng(0), amplitude=0.8))
     sim.torch("muscle_excitation")[:] = 1.0
+    sim.advance_activation()
     sim.eval_muscles()
     length = sim.torch("length").numpy()
     for a in range(1, AGENTS):
@@ -281,6 +282,7 @@ def test_contracture_shifts_force_length_curve(spec, sim4, layout):
     # Zero pose, at rest (v = 0 so f_V = 1), activation 1; no pennation in this model (cos = 1).
     assert np.all(spec.muscle_pennation == 0.0)
     sim.torch("muscle_excitation")[:] = 1.0
+    sim.advance_activation()
     sim.eval_muscles()
     np.testing.assert_array_equal(sim.torch("velocity").numpy(), 0.0)
     active, passive = sim.torch("active_tension").numpy(), sim.torch("passive_tension").numpy()
@@ -538,10 +540,6 @@ def test_torsion_rotates_femur_about_hip_knee_line(spec, sim4, layout):
     assert (rot1 @ rot[0, legs["R"][0]].T @ [0.0, 0.0, 1.0])[0] < -0.9 * np.sin(tau)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "builder.py computes torsion_axis once from the reference hip->knee line; a femur bone scale multiplies "
-    "the femur's body-frame y axis, which is 0.9 deg off that line, so the scaled knee centre lies ~0.6 mm off "
-    "the torsion axis and torsion moves it (0.34 mm at scale 0.9, torsion 0.55)"))
 def test_torsion_keeps_knee_centre_of_scaled_femur(spec, sim4, layout):
     msm, sim = sim4.msm, sim4
     femur, tibia, pelvis = spec.body_index("FemurR"), spec.body_index("TibiaR"), spec.body_index("Pelvis")
@@ -640,10 +638,6 @@ def test_agent_list_maps_rows_in_order(spec, fresh_and_reconditioned):
                                rtol=_F32_RTOL)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "Simulator.reset(agents) calls eval_muscles() for ALL agents, which runs advance_activation on every "
-    "agent: with activation_dynamics=True the activation of agents that were not reset advances one more dt "
-    "(simulator.py, Simulator.reset -> self.eval_muscles())"))
 def test_reconditioning_some_agents_keeps_others_activation_with_dynamics(spec):
     msm = build_model(spec, 2, device="cpu")
     sim = Simulator(msm, SimulatorConfig(activation_dynamics=True))

@@ -148,6 +148,7 @@ def test_body_wrenches_give_the_jt_generalized_forces(fd_setup, spec):
     """Applied muscle wrenches, mapped onto each DoF axis, equal J^T tension (the two kernels agree)."""
     msm, sim, _, _ = fd_setup
     sim.torch("muscle_excitation")[:] = 0.3
+    sim.advance_activation()
     sim.eval_muscles()
     sim.eval_jacobians()
     sim.state.clear_forces()

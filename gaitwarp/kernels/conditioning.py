@@ -49,7 +49,8 @@ def condition_bodies(
     body_bone_column: wp.array[int],
     body_long_axis: wp.array[int],
     body_torsion_column: wp.array[int],
-    body_torsion_axis: wp.array[wp.vec3],
+    body_torsion_child: wp.array[int],
+    body_torsion_sign: wp.array[float],
     # outputs (Newton model, all agents)
     body_mass_out: wp.array[float],
     body_inv_mass_out: wp.array[float],
@@ -80,11 +81,15 @@ def condition_bodies(
         joint_X_p_out[gb] = wp.transform(wp.cw_mul(wp.transform_get_translation(xp), sp), wp.transform_get_rotation(xp))
         xc = ref_joint_X_c[b]
         rot_c = wp.transform_get_rotation(xc)
+        t_c = wp.cw_mul(wp.transform_get_translation(xc), s)
         column = body_torsion_column[b]
         if column >= 0:
+            # Long axis: the scaled knee -> hip line, from the body frame into the joint frame.
+            t_knee = wp.cw_mul(wp.transform_get_translation(ref_joint_X_p[body_torsion_child[b]]), s)
+            axis = body_torsion_sign[b] * wp.normalize(wp.quat_rotate_inv(rot_c, t_c - t_knee))
             # Turning the body by +angle about the axis (joint frame) at the joint origin: X_c' = X_c * R(-angle).
-            rot_c = rot_c * wp.quat_from_axis_angle(body_torsion_axis[b], -torsion[agent, column])
-        joint_X_c_out[gb] = wp.transform(wp.cw_mul(wp.transform_get_translation(xc), s), rot_c)
+            rot_c = rot_c * wp.quat_from_axis_angle(axis, -torsion[agent, column])
+        joint_X_c_out[gb] = wp.transform(t_c, rot_c)
 
 
 @wp.kernel

@@ -89,7 +89,8 @@ class _Reference:
     bone_column: wp.array
     long_axis: wp.array
     torsion_column: wp.array
-    torsion_axis: wp.array
+    torsion_child: wp.array
+    torsion_sign: wp.array
     anchor_local: wp.array
     f0: wp.array
     contact_bodies: wp.array
@@ -175,7 +176,7 @@ class MusculoskeletalModel:
         wp.launch(kc.condition_bodies, dim=(n, self.body_count), device=device, inputs=[
             wp_ids, skeleton, torsion, self.body_count, self.shape_count, r.mass, r.inertia, r.half_extent,
             r.joint_X_p, r.joint_X_c, r.body_parent, r.body_shape, r.global_scaled, r.bone_column, r.long_axis,
-            r.torsion_column, r.torsion_axis,
+            r.torsion_column, r.torsion_child, r.torsion_sign,
         ], outputs=[m.body_mass, m.body_inv_mass, m.body_inertia, m.body_inv_inertia, m.shape_scale,
                     m.joint_X_p, m.joint_X_c])
         wp.launch(kc.condition_anchors, dim=(n, self.waypoint_count), device=device, inputs=[
@@ -326,17 +327,16 @@ def build_model(spec: MusculoskeletonSpec, agent_count: int, *, device: str | No
     global_scaled = np.array([name != "Head" for name in spec.body_name], np.int32)
     bone_column = np.array([skeleton_columns.get(name, -1) if name != "global" else -1 for name in spec.body_name], np.int32)
     torsion_column = np.array([torsion_columns.get(name, -1) for name in spec.body_name], np.int32)
-    torsion_axis = np.zeros((spec.body_count, 3))
+    torsion_child = np.full(spec.body_count, -1, np.int32)
+    torsion_sign = np.zeros(spec.body_count, np.float32)
     for b in np.flatnonzero(torsion_column >= 0):
         child = [c for c in range(spec.body_count) if spec.body_parent[c] == b]
         if len(child) != 1:
             raise ValueError(f"torsion body {spec.body_name[b]!r} needs exactly one child joint to define its long axis")
-        up = spec.joint_position[b] - spec.joint_position[child[0]]  # knee -> hip, world = joint frame at zero pose
-        up /= np.linalg.norm(up)
-        # Positive torsion turns the distal femur internally: +angle about the upward axis for the right leg
+        torsion_child[b] = child[0]
+        # Positive torsion turns the distal femur internally: +angle about the knee->hip axis for the right leg
         # (forward +z turns towards +x, the midline), -angle for the left (the model is x-mirrored).
-        left = spec.joint_position[b][0] > 0.0
-        torsion_axis[b] = -up if left else up
+        torsion_sign[b] = -1.0 if spec.joint_position[b][0] > 0.0 else 1.0
     contact = np.flatnonzero(spec.body_contact).astype(np.int32)
     ref_joint_X_p = model.joint_X_p.numpy()[:J]
     ref_joint_X_c = model.joint_X_c.numpy()[:J]
@@ -348,7 +348,8 @@ def build_model(spec: MusculoskeletonSpec, agent_count: int, *, device: str | No
         body_shape=arr(np.array([list(agent.shape_body).index(b) for b in range(B)]), wp.int32),
         global_scaled=arr(global_scaled, wp.int32), bone_column=arr(bone_column, wp.int32),
         long_axis=arr(np.array([_long_axis(spec, b) for b in range(B)]), wp.int32),
-        torsion_column=arr(torsion_column, wp.int32), torsion_axis=arr(torsion_axis.astype(np.float32), wp.vec3),
+        torsion_column=arr(torsion_column, wp.int32), torsion_child=arr(torsion_child, wp.int32),
+        torsion_sign=arr(torsion_sign, float),
         anchor_local=arr(anchors.local.astype(np.float32), wp.vec3), f0=arr(spec.muscle_f0.astype(np.float32), float),
         contact_bodies=arr(contact, wp.int32), root_position=wp.vec3(*map(float, spec.body_xform[0, :3])),
         ground_clearance=GROUND_CLEARANCE,

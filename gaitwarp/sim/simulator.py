@@ -1,7 +1,7 @@
 """The batched musculoskeletal simulator: N agents advanced together by Newton's MuJoCo solver plus our muscles.
 
-One substep (:meth:`Simulator.step`): muscle paths from the current body poses, activation dynamics,
-Hill tension, tension applied to the bodies as world wrenches in ``body_f``, then one solver step.
+One substep (:meth:`Simulator.step`): activation dynamics, muscle paths from the current body poses, Hill
+tension, tension applied to the bodies as world wrenches in ``body_f``, then one solver step.
 Every array lives on the model's device; :meth:`Simulator.torch` gives zero-copy torch views. The step
 does no host synchronisation, so a loop of steps can be captured in a CUDA graph
 (:meth:`Simulator.capture`). Agents that diverge are flagged on the device (:attr:`diverged`) and
@@ -162,15 +162,18 @@ class Simulator:
         self.eval_muscles()
 
     # --- the substep ----------------------------------------------------------------------------------------
-    def eval_muscles(self) -> None:
-        """Muscle paths, activation dynamics and tensions for the current state (no forces applied)."""
-        msm, ms, mm, cfg = self.msm, self.muscle_state, self.msm.muscles, self.config
-        A, M = msm.agent_count, msm.muscle_count
-        msm.eval_paths(self.state, ms.waypoint_world, ms.waypoint_velocity, ms.length, ms.velocity)
-        wp.launch(muscle_force.advance_activation, dim=(A, M), device=self.device,
+    def advance_activation(self) -> None:
+        """Activation after one substep of ``muscle_excitation`` (or = excitation without activation dynamics)."""
+        msm, ms, cfg = self.msm, self.muscle_state, self.config
+        wp.launch(muscle_force.advance_activation, dim=(msm.agent_count, msm.muscle_count), device=self.device,
                   inputs=[self.muscle_excitation, ms.activation, cfg.dt, int(cfg.activation_dynamics)],
                   outputs=[ms.activation])
-        wp.launch(muscle_force.eval_muscle_tension, dim=(A, M), device=self.device, inputs=[
+
+    def eval_muscles(self) -> None:
+        """Muscle paths and tensions at the current state and activation (no forces applied, no time passes)."""
+        msm, ms, mm, cfg = self.msm, self.muscle_state, self.msm.muscles, self.config
+        msm.eval_paths(self.state, ms.waypoint_world, ms.waypoint_velocity, ms.length, ms.velocity)
+        wp.launch(muscle_force.eval_muscle_tension, dim=(msm.agent_count, msm.muscle_count), device=self.device, inputs=[
             mm.muscle_l_mt0, mm.muscle_f0, mm.muscle_lm, mm.muscle_lt, mm.muscle_pennation, int(cfg.force_velocity),
             ms.activation, ms.length, ms.velocity,
         ], outputs=[ms.active_tension, ms.passive_tension, ms.tension])
@@ -207,6 +210,7 @@ class Simulator:
         """
         self.state.clear_forces()
         if muscles:
+            self.advance_activation()
             self.eval_muscles()
             if jacobians:
                 self.eval_jacobians()
