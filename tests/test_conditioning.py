@@ -149,7 +149,7 @@ def _written_arrays(msm) -> dict[str, np.ndarray]:
              "shape_scale", "joint_q", "joint_qd")
     out = {n: getattr(m, n).numpy().copy() for n in names}
     out.update(muscle_f0=mm.muscle_f0.numpy().copy(), muscle_l_mt0=mm.muscle_l_mt0.numpy().copy(),
-               anchor_local=mm.anchor_local.numpy().copy())
+               anchor_local=msm.anchor_local_scaled())
     return out
 
 
@@ -321,7 +321,7 @@ def test_bone_scale_stretches_femur_long_axis(spec, source_spec, sim4, layout):
     X_p, X_c = _joints(msm, "joint_X_p"), _joints(msm, "joint_X_c")
     mass, inertia, half = _bodies(msm, "body_mass"), _bodies(msm, "body_inertia"), _box_half_extent(msm)
     inv_mass, inv_inertia = _bodies(msm, "body_inv_mass"), _bodies(msm, "body_inv_inertia")
-    anchor_body, anchor_local = msm.muscles.anchor_body.numpy(), msm.muscles.anchor_local.numpy()
+    anchor_body, anchor_local = msm.muscles.anchor_body.numpy(), msm.anchor_local_scaled()
     on_femur = anchor_body == femur
     assert np.count_nonzero(on_femur) > 50
     ref_anchor = np.array([_local(source_spec, femur, p) for p in source_spec.waypoint_position])  # [W, 3]
@@ -428,7 +428,7 @@ def test_random_conditions_stand_on_ground_and_place_waypoints(spec, sim4, layou
         expected = np.einsum("wij,wj->wi", R, s[b] * ref_local) + body_q[a, b, :3]
         np.testing.assert_allclose(world[a, single], expected, atol=_POS_TOL, err_msg=f"agent {a}")
         # The stored anchors are the scaled reference anchors.
-        np.testing.assert_allclose(msm.muscles.anchor_local.numpy()[a, single, 0], s[b] * ref_local, atol=_POS_TOL)
+        np.testing.assert_allclose(msm.anchor_local_scaled()[a, single, 0], s[b] * ref_local, atol=_POS_TOL)
 
 
 def test_random_conditions_give_box_inertias_and_own_rest_lengths(spec, sim4, layout):

@@ -124,17 +124,17 @@ def test_muscle_is_an_internal_force(spec):
     newton.eval_fk(msm.model, sim.state.joint_q, sim.state.joint_qd, sim.state)
     sim.eval_muscles()
     M, B = msm.muscle_count, msm.body_count
-    mm = msm.muscles
+    mm, ms = msm.muscles, sim.muscle_state
     # One "agent" per muscle, each with only that muscle at 1000 N.
-    waypoints = wp.array(np.repeat(sim.muscle_state.waypoint_world.numpy(), M, axis=0), dtype=wp.vec3, device="cpu")
+    anchor_world = wp.array(np.repeat(ms.anchor_world.numpy(), M, axis=0), dtype=wp.vec3, device="cpu")
+    pull = wp.array(np.repeat(ms.waypoint_pull.numpy(), M, axis=0), dtype=wp.vec3, device="cpu")
     body_q = wp.array(np.tile(sim.state.body_q.numpy(), (M, 1)), dtype=wp.transform, device="cpu")
     body_com = wp.array(np.tile(msm.model.body_com.numpy(), (M, 1)), dtype=wp.vec3, device="cpu")
-    anchor_local = wp.array(np.repeat(mm.anchor_local.numpy(), M, axis=0), dtype=wp.vec3, device="cpu")
     tension = wp.array(1000.0 * np.eye(M, dtype=np.float32), dtype=float, device="cpu")
     body_f = wp.zeros(M * B, dtype=wp.spatial_vector, device="cpu")
     wp.launch(muscle_force.apply_muscle_tension, dim=(M, M), device="cpu",
-              inputs=[B, body_com, mm.muscle_waypoint_start, mm.anchor_body, mm.anchor_weight, anchor_local, body_q,
-                      waypoints, tension], outputs=[body_f])
+              inputs=[B, body_com, mm.muscle_waypoint_start, mm.anchor_body, mm.anchor_weight, body_q, anchor_world,
+                      pull, tension], outputs=[body_f])
     f = body_f.numpy().reshape(M, B, 6).astype(np.float64)
     com = body_q.numpy().reshape(M, B, 7)[:, :, :3]
     net_force = f[:, :, :3].sum(1)
@@ -148,13 +148,12 @@ def test_body_wrenches_give_the_jt_generalized_forces(fd_setup, spec):
     """Applied muscle wrenches, mapped onto each DoF axis, equal J^T tension (the two kernels agree)."""
     msm, sim, _, _ = fd_setup
     sim.torch("muscle_excitation")[:] = 0.3
-    sim.advance_activation()
     sim.eval_muscles()
     sim.eval_jacobians()
-    sim.state.clear_forces()
+    sim.advance_activation()
     sim.apply_muscle_forces()
     a = 0
-    body_f = wp.to_torch(sim.state.body_f).view(msm.agent_count, msm.body_count, 6)[a].numpy().astype(np.float64)
+    body_f = wp.to_torch(sim.muscle_body_wrenches()).view(msm.agent_count, msm.body_count, 6)[a].numpy().astype(np.float64)
     body_q = sim.torch("body_q")[a].numpy().astype(np.float64)
     axes = sim.torch("dof_axis")[a].numpy()
     origins = sim.torch("dof_origin")[a].numpy()
@@ -171,6 +170,10 @@ def test_body_wrenches_give_the_jt_generalized_forces(fd_setup, spec):
                 tau_wrench[d] += axes[d] @ torque_about_origin
     assert np.abs(tau_jt).max() > 10.0
     np.testing.assert_allclose(tau_wrench[6:], tau_jt[6:], atol=1e-2, rtol=1e-4)
+    # What the step applies: joint_f = J^T tension, nothing on the free root.
+    joint_f = wp.to_torch(sim.control.joint_f).view(msm.agent_count, -1)[a].numpy()
+    np.testing.assert_allclose(joint_f, tau_jt, atol=1e-3, rtol=1e-5)
+    np.testing.assert_array_equal(joint_f[:6], 0.0)
     # J^T A and J^T P split the same generalized force.
     jta = _dense_jt(msm, sim.torch("jta")[a].numpy())
     act = sim.torch("activation")[a].numpy()

@@ -3,7 +3,8 @@
 Launch dimensions are (updated agents, bodies | waypoints | muscles); ``agent_ids`` lists the agents
 to write, so a reset touches only the agents it re-conditions. Scaling follows the published rule:
 the global scale multiplies every body but the head uniformly, a bone scale multiplies its body's long
-axis; body-frame lengths (box, joint offsets, waypoints) scale per axis, mass with the volume.
+axis; body-frame lengths (box, joint offsets, waypoints) scale per axis, mass with the volume. The muscle
+anchors are not rewritten: the path kernels scale the reference anchors by ``body_scale``.
 """
 
 import warp as wp
@@ -59,13 +60,15 @@ def condition_bodies(
     shape_scale_out: wp.array[wp.vec3],
     joint_X_p_out: wp.array[wp.transform],
     joint_X_c_out: wp.array[wp.transform],
+    body_scale_out: wp.array2d[wp.vec3],
 ):
-    """Mass [kg], inertia [kg m^2], box half extents [m] and the joint frames of each body of the agents."""
+    """Mass [kg], inertia [kg m^2], box half extents [m], joint frames and per-axis scale of each body."""
     i, b = wp.tid()
     agent = agent_ids[i]
     s = body_scale(skeleton, agent, body_global_scaled[b], body_bone_column[b], body_long_axis[b])
     ratio = s[0] * s[1] * s[2]
     gb = agent * body_count + b
+    body_scale_out[agent, b] = s
     mass = ref_mass[b] * ratio
     inertia = scaled_inertia(ref_inertia[b], ratio, s)
     body_mass_out[gb] = mass
@@ -90,29 +93,6 @@ def condition_bodies(
             # Turning the body by +angle about the axis (joint frame) at the joint origin: X_c' = X_c * R(-angle).
             rot_c = rot_c * wp.quat_from_axis_angle(axis, -torsion[agent, column])
         joint_X_c_out[gb] = wp.transform(t_c, rot_c)
-
-
-@wp.kernel
-def condition_anchors(
-    agent_ids: wp.array[int],
-    skeleton: wp.array2d[float],
-    # Model (reference, one agent):
-    anchor_body: wp.array2d[int],
-    ref_anchor_local: wp.array2d[wp.vec3],
-    body_global_scaled: wp.array[int],
-    body_bone_column: wp.array[int],
-    body_long_axis: wp.array[int],
-    # outputs
-    anchor_local_out: wp.array3d[wp.vec3],
-):
-    """Waypoint anchors in their body frames [m], scaled with the body, [agents, waypoints, 2]."""
-    i, w = wp.tid()
-    agent = agent_ids[i]
-    for k in range(2):
-        b = anchor_body[w, k]
-        if b >= 0:
-            s = body_scale(skeleton, agent, body_global_scaled[b], body_bone_column[b], body_long_axis[b])
-            anchor_local_out[agent, w, k] = wp.cw_mul(ref_anchor_local[w, k], s)
 
 
 @wp.kernel

@@ -2,13 +2,12 @@
 
 J^T maps a muscle's tension to generalized forces: entry (m, d) = torque on DoF d per newton of
 tension = -dL_m/dq_d (the moment arm [m]). The non-zeros are listed by
-:class:`gaitwarp.sim.muscle_layout.MomentArmLayout`; launch dimension (agents, entries).
+:class:`gaitwarp.sim.muscle_layout.MomentArmLayout`; launch dimension (agents, entries), and
+(agents, DoF) for the per-DoF sums, which read the entries of their DoF (CSR by DoF, no atomics).
 """
 
 import warp as wp
 from newton import JointType
-
-from .muscle_path import waypoint_pull_direction
 
 JOINT_FREE = wp.constant(int(JointType.FREE))
 JOINT_REVOLUTE = wp.constant(int(JointType.REVOLUTE))
@@ -18,10 +17,8 @@ JOINT_D6 = wp.constant(int(JointType.D6))
 @wp.kernel
 def eval_dof_axes(
     # Model:
-    body_count: int,
     joint_count: int,
     dof_count: int,
-    coord_count: int,
     joint_type: wp.array[int],
     joint_parent: wp.array[int],
     joint_X_p: wp.array[wp.transform],
@@ -74,50 +71,61 @@ def eval_dof_axes(
 @wp.kernel
 def eval_muscle_jacobians(
     # Model:
-    body_count: int,
     muscle_waypoint_start: wp.array[int],
     anchor_body: wp.array2d[int],
     anchor_weight: wp.array2d[float],
-    anchor_local: wp.array3d[wp.vec3],
     body_ancestor_mask: wp.array[wp.int64],
     entry_muscle: wp.array[int],
     entry_dof: wp.array[int],
     dof_body: wp.array[int],
     # Data in:
-    body_q: wp.array[wp.transform],
-    waypoint_world: wp.array2d[wp.vec3],
+    anchor_world: wp.array3d[wp.vec3],
+    waypoint_pull: wp.array2d[wp.vec3],
     dof_axis: wp.array2d[wp.vec3],
     dof_origin: wp.array2d[wp.vec3],
     muscle_active_tension: wp.array2d[float],
-    muscle_passive_tension: wp.array2d[float],
     # outputs
     moment_arm_out: wp.array2d[float],
     jta_out: wp.array2d[float],
-    jtp_out: wp.array2d[float],
 ):
-    """Moment arm [m], J^T A [N m per unit activation] per entry, and J^T P [N m] accumulated per DoF.
-
-    ``jtp_out`` must be zeroed before the launch.
-    """
+    """Moment arm [m] and J^T A [N m per unit activation] of each non-zero, [agents, entries]."""
     agent, e = wp.tid()
     m = entry_muscle[e]
     d = entry_dof[e]
     joint_bit = wp.int64(1) << wp.int64(dof_body[d])
     axis = dof_axis[agent, d]
     origin = dof_origin[agent, d]
-    first = muscle_waypoint_start[m]
-    last = muscle_waypoint_start[m + 1] - 1
     arm = float(0.0)
-    for w in range(first, last + 1):
-        pull = waypoint_pull_direction(waypoint_world, agent, w, first, last)
+    for w in range(muscle_waypoint_start[m], muscle_waypoint_start[m + 1]):
+        pull = waypoint_pull[agent, w]
         for k in range(2):
             b = anchor_body[w, k]
             if b >= 0:
                 if (body_ancestor_mask[b] & joint_bit) != wp.int64(0):
-                    # dp/dq = sum_k w_k axis x (x_k - o) over the anchors the DoF moves; torque of the pull
-                    # at x_k about the axis: axis . ((x_k - o) x f) = (axis x (x_k - o)) . f
-                    x = wp.transform_point(body_q[agent * body_count + b], anchor_local[agent, w, k])
+                    # The DoF moves anchor x_k by axis x (x_k - o) per radian; the pull at x_k does work
+                    # (axis x (x_k - o)) . f = axis . ((x_k - o) x f), its torque about the axis.
+                    x = anchor_world[agent, w, k]
                     arm += anchor_weight[w, k] * wp.dot(wp.cross(axis, x - origin), pull)
     moment_arm_out[agent, e] = arm
     jta_out[agent, e] = arm * muscle_active_tension[agent, m]
-    wp.atomic_add(jtp_out, agent, d, arm * muscle_passive_tension[agent, m])
+
+
+@wp.kernel
+def eval_passive_torque(
+    # Model:
+    dof_entry_start: wp.array[int],
+    dof_entry: wp.array[int],
+    entry_muscle: wp.array[int],
+    # Data in:
+    moment_arm: wp.array2d[float],
+    muscle_passive_tension: wp.array2d[float],
+    # outputs
+    jtp_out: wp.array2d[float],
+):
+    """J^T P: passive muscle torque on each DoF [N m], [agents, dofs]."""
+    agent, d = wp.tid()
+    tau = float(0.0)
+    for i in range(dof_entry_start[d], dof_entry_start[d + 1]):
+        e = dof_entry[i]
+        tau += moment_arm[agent, e] * muscle_passive_tension[agent, entry_muscle[e]]
+    jtp_out[agent, d] = tau

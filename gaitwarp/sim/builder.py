@@ -53,7 +53,9 @@ class MuscleModel:
     anchor_weight: wp.array
     """Anchor weights, [W, 2], float32."""
     anchor_local: wp.array
-    """Anchor positions in their body frames [m], per agent, [A, W, 2], vec3."""
+    """Anchor positions in their body frames for the reference anatomy [m], [W, 2], vec3."""
+    body_scale: wp.array
+    """Per-axis scale of each body of each agent (its anchors scale with it), [A, B], vec3."""
     muscle_f0: wp.array
     """Maximum isometric force [N], [A, M], float32."""
     muscle_l_mt0: wp.array
@@ -72,6 +74,47 @@ class MuscleModel:
     """Agent-local DoF of each J^T non-zero, [N], int32."""
     dof_body: wp.array
     """Child body of each DoF's joint, [D], int32."""
+    dof_entry_start: wp.array
+    """J^T non-zeros of DoF d are dof_entry[dof_entry_start[d]:dof_entry_start[d+1]], [D + 1], int32."""
+    dof_entry: wp.array
+    """J^T non-zero indices grouped by DoF, [N], int32."""
+
+
+@dataclasses.dataclass
+class MuscleState:
+    """Time-varying muscle quantities of all agents: A = agents, M = muscles, W = waypoints, D = DoF,
+    N = non-zeros of J^T."""
+
+    activation: wp.array
+    """Muscle activation in [0, 1], [A, M]."""
+    anchor_world: wp.array
+    """Anchor points in world [m] (unused second anchors are not written), [A, W, 2], vec3."""
+    waypoint_world: wp.array
+    """Waypoint positions in world [m], [A, W], vec3."""
+    waypoint_velocity: wp.array
+    """Waypoint velocities in world [m/s], [A, W], vec3."""
+    waypoint_pull: wp.array
+    """Force on each waypoint per newton of tension (= -dL/dp), [A, W], vec3."""
+    length: wp.array
+    """Musculotendon path length [m], [A, M]."""
+    velocity: wp.array
+    """Path lengthening velocity [m/s], [A, M]."""
+    active_tension: wp.array
+    """Tension per unit activation [N], [A, M]."""
+    passive_tension: wp.array
+    """Passive tension [N], [A, M]."""
+    tension: wp.array
+    """Total tendon tension [N], [A, M]."""
+    dof_axis: wp.array
+    """World axis of each rotational DoF (zero for the root), [A, D], vec3."""
+    dof_origin: wp.array
+    """A world point on each DoF axis [m], [A, D], vec3."""
+    moment_arm: wp.array
+    """J^T non-zeros: torque per newton of tension [m], [A, N]."""
+    jta: wp.array
+    """J^T A non-zeros: torque per unit activation [N m], [A, N]."""
+    jtp: wp.array
+    """J^T P: passive muscle torque per DoF [N m], [A, D]."""
 
 
 @dataclasses.dataclass
@@ -91,7 +134,6 @@ class _Reference:
     torsion_column: wp.array
     torsion_child: wp.array
     torsion_sign: wp.array
-    anchor_local: wp.array
     f0: wp.array
     contact_bodies: wp.array
     root_position: wp.vec3
@@ -178,10 +220,7 @@ class MusculoskeletalModel:
             r.joint_X_p, r.joint_X_c, r.body_parent, r.body_shape, r.global_scaled, r.bone_column, r.long_axis,
             r.torsion_column, r.torsion_child, r.torsion_sign,
         ], outputs=[m.body_mass, m.body_inv_mass, m.body_inertia, m.body_inv_inertia, m.shape_scale,
-                    m.joint_X_p, m.joint_X_c])
-        wp.launch(kc.condition_anchors, dim=(n, self.waypoint_count), device=device, inputs=[
-            wp_ids, skeleton, mm.anchor_body, r.anchor_local, r.global_scaled, r.bone_column, r.long_axis,
-        ], outputs=[mm.anchor_local])
+                    m.joint_X_p, m.joint_X_c, mm.body_scale])
         wp.launch(kc.condition_muscle_force, dim=(n, self.muscle_count), device=device, inputs=[
             wp_ids, wp.from_torch(c.muscle_force.contiguous()), r.f0], outputs=[mm.muscle_f0])
         wp.launch(kc.reset_zero_pose, dim=n, device=device, inputs=[
@@ -195,22 +234,43 @@ class MusculoskeletalModel:
             wp_ids, self.body_count, self.shape_count, self.coord_count, r.ground_clearance, r.contact_bodies,
             r.body_shape, scratch.body_q, m.shape_scale], outputs=[m.joint_q])
         newton.eval_fk(m, m.joint_q, m.joint_qd, scratch, mask=mask)
-        waypoint_world = wp.empty((self.agent_count, self.waypoint_count), dtype=wp.vec3, device=device)
-        waypoint_velocity = wp.empty_like(waypoint_world)
-        length = wp.empty((self.agent_count, self.muscle_count), dtype=float, device=device)
-        velocity = wp.empty_like(length)
-        self.eval_paths(scratch, waypoint_world, waypoint_velocity, length, velocity)
+        scratch_muscles = self.muscle_state()
+        self.eval_muscle_paths(scratch, scratch_muscles, force_velocity=False)
         wp.launch(kc.condition_rest_length, dim=(n, self.muscle_count), device=device, inputs=[
-            wp_ids, wp.from_torch(c.muscle_length.contiguous()), length], outputs=[mm.muscle_l_mt0])
+            wp_ids, wp.from_torch(c.muscle_length.contiguous()), scratch_muscles.length], outputs=[mm.muscle_l_mt0])
 
-    def eval_paths(self, state: newton.State, waypoint_world, waypoint_velocity, muscle_length, muscle_velocity):
-        """Waypoints [A, W] and path lengths/velocities [A, M] of all agents in ``state``."""
-        mm = self.muscles
+    def muscle_state(self) -> MuscleState:
+        """A new, zeroed :class:`MuscleState` for all agents (like ``newton.Model.state()``)."""
+        A, M, W, D = self.agent_count, self.muscle_count, self.waypoint_count, self.dof_count
+        N = self.moment_arm_layout.entry_dof.shape[0]
+
+        def zeros(shape, dtype=float):
+            return wp.zeros(shape, dtype=dtype, device=self.device)
+
+        return MuscleState(
+            activation=zeros((A, M)), anchor_world=zeros((A, W, 2), wp.vec3), waypoint_world=zeros((A, W), wp.vec3),
+            waypoint_velocity=zeros((A, W), wp.vec3), waypoint_pull=zeros((A, W), wp.vec3), length=zeros((A, M)),
+            velocity=zeros((A, M)), active_tension=zeros((A, M)), passive_tension=zeros((A, M)),
+            tension=zeros((A, M)), dof_axis=zeros((A, D), wp.vec3), dof_origin=zeros((A, D), wp.vec3),
+            moment_arm=zeros((A, N)), jta=zeros((A, N)), jtp=zeros((A, D)),
+        )
+
+    def anchor_local_scaled(self) -> np.ndarray:
+        """Each agent's anchors in their body frames [m] (reference anchors x body scale), [A, W, 2, 3] (host copy)."""
+        body = self.muscles.anchor_body.numpy()
+        scale = self.muscles.body_scale.numpy()[:, np.maximum(body, 0)]  # [A, W, 2, 3]
+        return self.muscles.anchor_local.numpy()[None] * np.where((body >= 0)[None, :, :, None], scale, 1.0)
+
+    def eval_muscle_paths(self, state: newton.State, muscle_state: MuscleState, *, force_velocity: bool = True):
+        """Anchors, waypoints [A, W], path lengths/velocities, pulls and tensions per unit activation [A, M]."""
+        mm, ms = self.muscles, muscle_state
         wp.launch(kp.eval_waypoints, dim=(self.agent_count, self.waypoint_count), device=self.device, inputs=[
-            self.body_count, self.model.body_com, mm.anchor_body, mm.anchor_weight, mm.anchor_local,
-            state.body_q, state.body_qd], outputs=[waypoint_world, waypoint_velocity])
-        wp.launch(kp.eval_path_length, dim=(self.agent_count, self.muscle_count), device=self.device, inputs=[
-            mm.muscle_waypoint_start, waypoint_world, waypoint_velocity], outputs=[muscle_length, muscle_velocity])
+            self.body_count, self.model.body_com, mm.body_scale, mm.anchor_body, mm.anchor_weight, mm.anchor_local,
+            state.body_q, state.body_qd], outputs=[ms.anchor_world, ms.waypoint_world, ms.waypoint_velocity])
+        wp.launch(kp.eval_muscle_paths, dim=(self.agent_count, self.muscle_count), device=self.device, inputs=[
+            mm.muscle_waypoint_start, mm.muscle_l_mt0, mm.muscle_f0, mm.muscle_lm, mm.muscle_lt, mm.muscle_pennation,
+            int(force_velocity), ms.waypoint_world, ms.waypoint_velocity,
+        ], outputs=[ms.length, ms.velocity, ms.waypoint_pull, ms.active_tension, ms.passive_tension])
 
 
 def _transform(p, q) -> wp.transform:
@@ -308,18 +368,26 @@ def build_model(spec: MusculoskeletonSpec, agent_count: int, *, device: str | No
     def arr(x, dtype):
         return wp.array(np.ascontiguousarray(x), dtype=dtype, device=device)
 
-    anchor_local_all = np.broadcast_to(anchors.local, (agent_count, W, 2, 3)).astype(np.float32)
+    # Rest lengths before conditioning: the reference zero-pose path lengths (overwritten per agent below).
+    segments = np.linalg.norm(np.diff(spec.waypoint_position, axis=0), axis=1)
+    inside = np.ones(W - 1, bool)
+    inside[spec.muscle_waypoint_start[1:-1] - 1] = False  # no segment between two muscles
+    ref_length = np.add.reduceat(np.where(inside, segments, 0.0), spec.muscle_waypoint_start[:-1])
+    by_dof = np.argsort(arm_layout.entry_dof, kind="stable").astype(np.int32)
+    dof_entry_start = np.searchsorted(arm_layout.entry_dof[by_dof], np.arange(D + 1)).astype(np.int32)
     muscles = MuscleModel(
         muscle_waypoint_start=arr(spec.muscle_waypoint_start, wp.int32),
         anchor_body=arr(anchors.body, wp.int32), anchor_weight=arr(anchors.weight.astype(np.float32), float),
-        anchor_local=arr(anchor_local_all, wp.vec3),
+        anchor_local=arr(anchors.local.astype(np.float32), wp.vec3),
+        body_scale=arr(np.ones((agent_count, B, 3), np.float32), wp.vec3),
         muscle_f0=arr(np.broadcast_to(spec.muscle_f0, (agent_count, M)).astype(np.float32), float),
-        muscle_l_mt0=wp.zeros((agent_count, M), dtype=float, device=device),
+        muscle_l_mt0=arr(np.broadcast_to(ref_length, (agent_count, M)).astype(np.float32), float),
         muscle_lm=arr(spec.muscle_lm.astype(np.float32), float), muscle_lt=arr(spec.muscle_lt.astype(np.float32), float),
         muscle_pennation=arr(spec.muscle_pennation.astype(np.float32), float),
         body_ancestor_mask=arr(body_ancestor_masks(spec), wp.int64),
         entry_muscle=arr(arm_layout.entry_muscle, wp.int32), entry_dof=arr(arm_layout.entry_dof, wp.int32),
-        dof_body=arr(arm_layout.dof_body, wp.int32),
+        dof_body=arr(arm_layout.dof_body, wp.int32), dof_entry_start=arr(dof_entry_start, wp.int32),
+        dof_entry=arr(by_dof, wp.int32),
     )
 
     skeleton_columns = {name: i for i, name in enumerate(layout.skeleton_names)}
@@ -350,7 +418,7 @@ def build_model(spec: MusculoskeletonSpec, agent_count: int, *, device: str | No
         long_axis=arr(np.array([_long_axis(spec, b) for b in range(B)]), wp.int32),
         torsion_column=arr(torsion_column, wp.int32), torsion_child=arr(torsion_child, wp.int32),
         torsion_sign=arr(torsion_sign, float),
-        anchor_local=arr(anchors.local.astype(np.float32), wp.vec3), f0=arr(spec.muscle_f0.astype(np.float32), float),
+        f0=arr(spec.muscle_f0.astype(np.float32), float),
         contact_bodies=arr(contact, wp.int32), root_position=wp.vec3(*map(float, spec.body_xform[0, :3])),
         ground_clearance=GROUND_CLEARANCE,
     )

@@ -1,7 +1,8 @@
 """The batched musculoskeletal simulator: N agents advanced together by Newton's MuJoCo solver plus our muscles.
 
-One substep (:meth:`Simulator.step`): activation dynamics, muscle paths from the current body poses, Hill
-tension, tension applied to the bodies as world wrenches in ``body_f``, then one solver step.
+One substep (:meth:`Simulator.step`): muscle paths and moment arms (J^T, J^T A, J^T P) from the current
+body poses, an optional controller (the muscle-coordination network) that sets the excitations, activation
+and Hill tension, the generalized muscle forces J^T tension in ``control.joint_f``, then one solver step.
 Every array lives on the model's device; :meth:`Simulator.torch` gives zero-copy torch views. The step
 does no host synchronisation, so a loop of steps can be captured in a CUDA graph
 (:meth:`Simulator.capture`). Agents that diverge are flagged on the device (:attr:`diverged`) and
@@ -17,7 +18,7 @@ import torch
 import warp as wp
 
 from ..kernels import health, moment_arm, muscle_force
-from .builder import CONDITION_MODEL_FLAGS, MusculoskeletalModel
+from .builder import CONDITION_MODEL_FLAGS, MusculoskeletalModel, MuscleState
 from .conditions import Conditions
 
 
@@ -43,39 +44,6 @@ class SimulatorConfig:
     """MuJoCo contacts per world."""
 
 
-@dataclasses.dataclass
-class MuscleState:
-    """Time-varying muscle quantities of all agents: A = agents, M = muscles, W = waypoints, D = DoF,
-    N = non-zeros of J^T."""
-
-    activation: wp.array
-    """Muscle activation in [0, 1], [A, M]."""
-    waypoint_world: wp.array
-    """Waypoint positions in world [m], [A, W], vec3."""
-    waypoint_velocity: wp.array
-    """Waypoint velocities in world [m/s], [A, W], vec3."""
-    length: wp.array
-    """Musculotendon path length [m], [A, M]."""
-    velocity: wp.array
-    """Path lengthening velocity [m/s], [A, M]."""
-    active_tension: wp.array
-    """Tension per unit activation [N], [A, M]."""
-    passive_tension: wp.array
-    """Passive tension [N], [A, M]."""
-    tension: wp.array
-    """Total tendon tension [N], [A, M]."""
-    dof_axis: wp.array
-    """World axis of each rotational DoF (zero for the root), [A, D], vec3."""
-    dof_origin: wp.array
-    """A world point on each DoF axis [m], [A, D], vec3."""
-    moment_arm: wp.array
-    """J^T non-zeros: torque per newton of tension [m], [A, N]."""
-    jta: wp.array
-    """J^T A non-zeros: torque per unit activation [N m], [A, N]."""
-    jtp: wp.array
-    """J^T P: passive muscle torque per DoF [N m], [A, D]."""
-
-
 class Simulator:
     """Advances the agents of a :class:`~gaitwarp.sim.builder.MusculoskeletalModel` one substep at a time.
 
@@ -89,8 +57,7 @@ class Simulator:
         self.config = config or SimulatorConfig()
         self.model = msm.model
         self.device = msm.device
-        A, M, W, D = msm.agent_count, msm.muscle_count, msm.waypoint_count, msm.dof_count
-        N = msm.moment_arm_layout.entry_dof.shape[0]
+        A, M = msm.agent_count, msm.muscle_count
         self.solver = newton.solvers.SolverMuJoCo(self.model, njmax=self.config.njmax, nconmax=self.config.nconmax)
         self.state = self.model.state()
         self._state_next = self.model.state()
@@ -99,12 +66,7 @@ class Simulator:
         def zeros(shape, dtype=float):
             return wp.zeros(shape, dtype=dtype, device=self.device)
 
-        self.muscle_state = MuscleState(
-            activation=zeros((A, M)), waypoint_world=zeros((A, W), wp.vec3), waypoint_velocity=zeros((A, W), wp.vec3),
-            length=zeros((A, M)), velocity=zeros((A, M)), active_tension=zeros((A, M)),
-            passive_tension=zeros((A, M)), tension=zeros((A, M)), dof_axis=zeros((A, D), wp.vec3),
-            dof_origin=zeros((A, D), wp.vec3), moment_arm=zeros((A, N)), jta=zeros((A, N)), jtp=zeros((A, D)),
-        )
+        self.muscle_state = msm.muscle_state()
         self.muscle_excitation = zeros((A, M))
         """Control: muscle excitations in [0, 1], [A, M]; write through :meth:`torch` for zero-copy."""
         self.diverged = zeros(A, wp.int32)
@@ -153,68 +115,81 @@ class Simulator:
         mask = wp.zeros(A, dtype=bool, device=self.device)
         wp.to_torch(mask)[ids] = True
         newton.eval_fk(self.model, self.state.joint_q, self.state.joint_qd, self.state, mask=mask)
-        for name in ("activation", "tension", "active_tension", "passive_tension"):
-            self.torch(name)[ids] = 0.0
+        self.torch("activation")[ids] = 0.0
         self.torch("muscle_excitation")[ids] = 0.0
         if self.msm.pd_actuated:
             self.torch("joint_target_q")[ids] = 0.0
         self.torch("diverged")[ids] = 0
         self.eval_muscles()
+        self.torch("tension")[ids] = self.torch("passive_tension")[ids]
 
     # --- the substep ----------------------------------------------------------------------------------------
-    def advance_activation(self) -> None:
-        """Activation after one substep of ``muscle_excitation`` (or = excitation without activation dynamics)."""
-        msm, ms, cfg = self.msm, self.muscle_state, self.config
-        wp.launch(muscle_force.advance_activation, dim=(msm.agent_count, msm.muscle_count), device=self.device,
-                  inputs=[self.muscle_excitation, ms.activation, cfg.dt, int(cfg.activation_dynamics)],
-                  outputs=[ms.activation])
-
     def eval_muscles(self) -> None:
-        """Muscle paths and tensions at the current state and activation (no forces applied, no time passes)."""
-        msm, ms, mm, cfg = self.msm, self.muscle_state, self.msm.muscles, self.config
-        msm.eval_paths(self.state, ms.waypoint_world, ms.waypoint_velocity, ms.length, ms.velocity)
-        wp.launch(muscle_force.eval_muscle_tension, dim=(msm.agent_count, msm.muscle_count), device=self.device, inputs=[
-            mm.muscle_l_mt0, mm.muscle_f0, mm.muscle_lm, mm.muscle_lt, mm.muscle_pennation, int(cfg.force_velocity),
-            ms.activation, ms.length, ms.velocity,
-        ], outputs=[ms.active_tension, ms.passive_tension, ms.tension])
+        """Muscle paths and tensions per unit activation at the current state (no forces, no time passes)."""
+        self.msm.eval_muscle_paths(self.state, self.muscle_state, force_velocity=self.config.force_velocity)
 
     def eval_jacobians(self) -> None:
-        """J^T (moment arms), J^T A and J^T P for the current state; call after :meth:`eval_muscles`."""
+        """J^T (moment arms), J^T A and J^T P at the current state; call after :meth:`eval_muscles`."""
         msm, ms, mm, m = self.msm, self.muscle_state, self.msm.muscles, self.model
-        wp.launch(moment_arm.eval_dof_axes, dim=(msm.agent_count, msm.joint_count), device=self.device, inputs=[
-            msm.body_count, msm.joint_count, msm.dof_count, msm.coord_count, m.joint_type, m.joint_parent, m.joint_X_p,
-            m.joint_axis, m.joint_q_start, m.joint_qd_start, self.state.body_q, self.state.joint_q,
+        A = msm.agent_count
+        wp.launch(moment_arm.eval_dof_axes, dim=(A, msm.joint_count), device=self.device, inputs=[
+            msm.joint_count, msm.dof_count, m.joint_type, m.joint_parent, m.joint_X_p, m.joint_axis, m.joint_q_start,
+            m.joint_qd_start, self.state.body_q, self.state.joint_q,
         ], outputs=[ms.dof_axis, ms.dof_origin])
-        ms.jtp.zero_()
-        wp.launch(moment_arm.eval_muscle_jacobians, dim=(msm.agent_count, mm.entry_dof.shape[0]), device=self.device,
-                  inputs=[msm.body_count, mm.muscle_waypoint_start, mm.anchor_body, mm.anchor_weight, mm.anchor_local,
-                          mm.body_ancestor_mask, mm.entry_muscle, mm.entry_dof, mm.dof_body, self.state.body_q,
-                          ms.waypoint_world, ms.dof_axis, ms.dof_origin,
-                          ms.active_tension, ms.passive_tension],
-                  outputs=[ms.moment_arm, ms.jta, ms.jtp])
+        wp.launch(moment_arm.eval_muscle_jacobians, dim=(A, mm.entry_dof.shape[0]), device=self.device, inputs=[
+            mm.muscle_waypoint_start, mm.anchor_body, mm.anchor_weight, mm.body_ancestor_mask, mm.entry_muscle,
+            mm.entry_dof, mm.dof_body, ms.anchor_world, ms.waypoint_pull, ms.dof_axis, ms.dof_origin,
+            ms.active_tension,
+        ], outputs=[ms.moment_arm, ms.jta])
+        wp.launch(moment_arm.eval_passive_torque, dim=(A, msm.dof_count), device=self.device, inputs=[
+            mm.dof_entry_start, mm.dof_entry, mm.entry_muscle, ms.moment_arm, ms.passive_tension], outputs=[ms.jtp])
+
+    def advance_activation(self) -> None:
+        """Activation after one substep of ``muscle_excitation`` (= excitation without activation dynamics), and
+        the tension it gives with the tensions per unit activation of :meth:`eval_muscles`."""
+        msm, ms, cfg = self.msm, self.muscle_state, self.config
+        wp.launch(muscle_force.advance_activation, dim=(msm.agent_count, msm.muscle_count), device=self.device,
+                  inputs=[self.muscle_excitation, ms.activation, ms.active_tension, ms.passive_tension, cfg.dt,
+                          int(cfg.activation_dynamics)], outputs=[ms.activation, ms.tension])
 
     def apply_muscle_forces(self) -> None:
-        """Adds the current tensions to ``state.body_f`` (world wrenches at the body COMs)."""
+        """Writes the generalized muscle forces J^T tension into ``control.joint_f`` [N m] (0 on the root)."""
         msm, ms, mm = self.msm, self.muscle_state, self.msm.muscles
+        wp.launch(muscle_force.eval_joint_forces, dim=(msm.agent_count, msm.dof_count), device=self.device,
+                  inputs=[msm.dof_count, mm.dof_entry_start, mm.dof_entry, mm.entry_muscle, ms.moment_arm, ms.tension],
+                  outputs=[self.control.joint_f])
+
+    def muscle_body_wrenches(self) -> wp.array:
+        """The muscles' pull on every body as world wrenches at the COMs (force, torque), [A * B], for
+        inspection: the same forces the step applies through ``joint_f``."""
+        msm, ms, mm = self.msm, self.muscle_state, self.msm.muscles
+        body_f = wp.zeros(msm.agent_count * msm.body_count, dtype=wp.spatial_vector, device=self.device)
         wp.launch(muscle_force.apply_muscle_tension, dim=(msm.agent_count, msm.muscle_count), device=self.device,
                   inputs=[msm.body_count, self.model.body_com, mm.muscle_waypoint_start, mm.anchor_body, mm.anchor_weight,
-                          mm.anchor_local, self.state.body_q, ms.waypoint_world, ms.tension],
-                  outputs=[self.state.body_f])
+                          self.state.body_q, ms.anchor_world, ms.waypoint_pull, ms.tension], outputs=[body_f])
+        return body_f
 
-    def step(self, *, muscles: bool = True, jacobians: bool = False) -> None:
-        """Advances all agents by ``config.dt``: muscle forces from ``muscle_excitation``, then the solver.
+    def step(self, *, muscles: bool = True, controller=None) -> None:
+        """Advances all agents by ``config.dt``.
+
+        Muscle paths, J^T, J^T A and J^T P at the current state; then ``controller(self)``, if given, may
+        write ``muscle_excitation`` from them (a muscle-coordination network); then activation, tension
+        and the generalized muscle forces; then one solver step.
 
         Args:
             muscles: Apply muscle forces (False: physics only, e.g. PD-actuated tests or benchmarks).
-            jacobians: Also evaluate J^T, J^T A and J^T P before the solver step.
+            controller: Called as ``controller(simulator)`` before the activation update; must not sync the host.
         """
         self.state.clear_forces()
         if muscles:
-            self.advance_activation()
             self.eval_muscles()
-            if jacobians:
-                self.eval_jacobians()
+            self.eval_jacobians()
+            if controller is not None:
+                controller(self)
+            self.advance_activation()
             self.apply_muscle_forces()
+        else:
+            self.control.joint_f.zero_()
         self.solver.step(self.state, self._state_next, self.control, None, self.config.dt)
         # Copy back rather than swap, so torch views and captured graphs keep pointing at one buffer.
         self.state.assign(self._state_next)
