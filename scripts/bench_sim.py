@@ -1,11 +1,19 @@
-"""Benchmark of the batched substep: physics only, muscles only, and both, for several agent counts.
+"""Benchmark of the batched substep, with MuJoCo Warp's native muscles on the same model as the peer.
 
     python scripts/bench_sim.py --device cpu --agents 1 4 16
-    python scripts/bench_sim.py --device cuda:0 --agents 1024 4096 8192 16384
+    python scripts/bench_sim.py --device cuda:0 --agents 1024 4096 8192 16384 --peer --check
 
-Reports agent-substeps per second (agents x substeps / wall time) of each mode, the time of
-re-conditioning every agent in place, and device memory per agent; writes a JSON under ``bench/``.
-On CUDA each timed block is one CUDA graph of ``--substeps`` substeps, replayed ``--reps`` times.
+For each agent count N it reports agent-substeps per second (N x substeps / wall time) of
+  full      the GaitNet substep: muscle paths, J^T / J^T A / J^T P, PD desired torques, the muscle
+            network (random 256x3 MLP), activation, J^T tension, Newton's MuJoCo solver step
+  physics   the solver step alone (no muscle forces)
+  muscles   the muscle stages without the network and the solver
+the time of each stage alone, device memory per agent, and the time to re-condition (and reset)
+min(N, 4096) agents in place. ``--peer`` also times MuJoCo Warp stepping the exported MJCF with its own
+muscles (spatial tendons + <muscle> actuators) for the same N, and MuJoCo C on one CPU core.
+``--check`` runs the seeded reference rollout on the device and on the CPU and reports their largest
+difference. On CUDA each timed block is one CUDA graph of ``--substeps`` substeps (one control step),
+replayed ``--reps`` times. Writes ``bench/sim_<device>_<date>.json`` (or under ``--out``).
 """
 
 from __future__ import annotations
@@ -18,30 +26,25 @@ import platform
 import sys
 import time
 
+import numpy as np
 import torch
 import warp as wp
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
 
+from gaitwarp.learn.muscle_net import MuscleCoordinationNetwork  # noqa: E402
 from gaitwarp.sim.builder import build_model  # noqa: E402
-from gaitwarp.sim.conditions import Conditions  # noqa: E402
+from gaitwarp.sim.muscle_control import MuscleNetworkController, network_input_size  # noqa: E402
+from gaitwarp.sim.reference_rollout import compare_rollouts, reference_rollout, uniform_conditions  # noqa: E402
 from gaitwarp.sim.simulator import Simulator  # noqa: E402
 from gaitwarp.sim.usd_asset import load_usd_asset  # noqa: E402
 
-
-def _uniform_conditions(layout, count, generator, device):
-    """Conditions drawn uniformly in the valid ranges."""
-    fields = {}
-    for field in ("gait", "skeleton", "torsion", "muscle_length", "muscle_force"):
-        lo = torch.as_tensor(layout.lower[field], dtype=torch.float32)
-        hi = torch.as_tensor(layout.upper[field], dtype=torch.float32)
-        u = torch.rand((count, lo.shape[0]), generator=generator)
-        fields[field] = (lo + u * (hi - lo)).to(device)
-    return Conditions(**fields)
+RECONDITION_AGENTS = 4096
+"""Agents re-conditioned at once in the reset timing (the target: under 10 ms)."""
 
 
-def _time(fn, device, reps: int) -> float:
+def _seconds_per_call(fn, device, reps: int) -> float:
     """Seconds per call of fn, after one warm-up call."""
     fn()
     wp.synchronize_device(device)
@@ -52,65 +55,78 @@ def _time(fn, device, reps: int) -> float:
     return (time.perf_counter() - start) / reps
 
 
+def _time_block(fn, device, substeps: int, reps: int) -> float:
+    """Seconds per substep of fn repeated ``substeps`` times: one CUDA graph on CUDA, eager on the CPU."""
+    if device.is_cuda:
+        fn()  # modules load before capture
+        with wp.ScopedCapture(device=device) as capture:
+            for _ in range(substeps):
+                fn()
+        return _seconds_per_call(lambda: wp.capture_launch(capture.graph), device, reps) / substeps
+    return _seconds_per_call(lambda: [fn() for _ in range(substeps)], device, reps) / substeps
+
+
 def bench_one(spec, agents: int, device, substeps: int, reps: int) -> dict:
     build_start = time.perf_counter()
     msm = build_model(spec, agents, device=device)
     sim = Simulator(msm)
+    torch_device = wp.device_to_torch(device)
+    torch.manual_seed(0)
+    network = MuscleCoordinationNetwork(network_input_size(sim), spec.muscle_count).to(torch_device)
+    controller = MuscleNetworkController(sim, network)
     build_s = time.perf_counter() - build_start
     generator = torch.Generator().manual_seed(0)
-    torch_device = wp.device_to_torch(device)
-    sim.torch("muscle_excitation")[:] = torch.rand((agents, msm.muscle_count), generator=generator).to(torch_device) * 0.1
+    wp.to_torch(controller.target_q).copy_(0.1 * torch.rand(tuple(controller.target_q.shape), generator=generator))
 
     def muscles_only():
-        sim.state.clear_forces()
         sim.eval_muscles()
         sim.eval_jacobians()
+        sim.advance_activation()
         sim.apply_muscle_forces()
 
-    modes = {
+    def activation_and_force():
+        sim.advance_activation()
+        sim.apply_muscle_forces()
+
+    blocks = {
+        "full": lambda: sim.step(controller=controller),
         "physics": lambda: sim.step(muscles=False),
         "muscles": muscles_only,
-        "full": lambda: sim.step(jacobians=True),
-    }
-    # Per-stage times: the same calls, each alone, in a graph (CUDA) or eagerly (CPU).
-    stages = {
-        "muscle_path": lambda: msm.eval_paths(sim.state, sim.muscle_state.waypoint_world, sim.muscle_state.waypoint_velocity,
-                                              sim.muscle_state.length, sim.muscle_state.velocity),
-        "muscle_force": sim.eval_muscles,
+        "muscle_path": sim.eval_muscles,
         "moment_arms": sim.eval_jacobians,
-        "apply_forces": sim.apply_muscle_forces,
+        "network": lambda: controller(sim),
+        "activation_force": activation_and_force,
     }
-    result = {"N": agents, "build_s": round(build_s, 3)}
-    per_block = {}
-    for name, fn in {**modes, **stages}.items():
-        if device.is_cuda:
-            fn()  # load modules before capture
-            with wp.ScopedCapture(device=device) as capture:
-                for _ in range(substeps):
-                    fn()
-            seconds = _time(lambda: wp.capture_launch(capture.graph), device, reps)
-        else:
-            seconds = _time(lambda: [fn() for _ in range(substeps)], device, reps)
-        per_block[name] = seconds
+    seconds = {}
+    for name, fn in blocks.items():
+        seconds[name] = _time_block(fn, device, substeps, reps)
         sim.reset()
-    rate = {k: agents * substeps / per_block[k] for k in modes}
-    result["agent_substeps_per_s"] = rate["full"]
-    result["physics_only_agent_substeps_per_s"] = rate["physics"]
-    result["muscles_only_agent_substeps_per_s"] = rate["muscles"]
-    result["stage_ms"] = {k: 1e3 * per_block[k] / substeps for k in per_block}
-    # The muscle-path stage is inside "muscle_force" (eval_muscles evaluates paths first).
-    conditions = _uniform_conditions(msm.condition_layout, agents, generator, torch_device)
-    wp.synchronize_device(device)
-    start = time.perf_counter()
-    sim.set_conditions(conditions)
-    wp.synchronize_device(device)
-    result["recondition_all_ms"] = 1e3 * (time.perf_counter() - start)
+    result = {
+        "N": agents,
+        "agent_substeps_per_s": agents / seconds["full"],
+        "physics_only_agent_substeps_per_s": agents / seconds["physics"],
+        "muscles_only_agent_substeps_per_s": agents / seconds["muscles"],
+        "stage_ms": {k: 1e3 * v for k, v in seconds.items()},
+        "build_s": round(build_s, 3),
+    }
+    # Re-conditioning at a reset: write the anatomy of min(N, 4096) agents in place, notify, reset them.
+    count = min(agents, RECONDITION_AGENTS)
+    ids = torch.randperm(agents, generator=generator)[:count].to(torch_device)
+    conditions = uniform_conditions(msm.condition_layout, count, generator).to(torch_device)
+    times = []
+    for _ in range(3):
+        wp.synchronize_device(device)
+        start = time.perf_counter()
+        sim.set_conditions(conditions, ids)
+        wp.synchronize_device(device)
+        times.append(time.perf_counter() - start)
+    result["recondition_agents"] = count
+    result["recondition_ms"] = 1e3 * min(times)
     if device.is_cuda:
         free, total = torch.cuda.mem_get_info(torch_device)
         result["gpu_mem_bytes_per_agent"] = (total - free) / agents
         result["warp_mempool_bytes_per_agent"] = wp.get_mempool_used_mem_current(device) / agents
-    diverged = int((sim.torch("diverged") != 0).sum())
-    result["diverged_agents_after_bench"] = diverged
+    result["diverged_agents"] = int((sim.torch("diverged") != 0).sum())
     return result
 
 
@@ -120,27 +136,63 @@ def main(argv=None):
     parser.add_argument("--agents", type=int, nargs="+", default=[1, 4, 16], help="agent counts N")
     parser.add_argument("--substeps", type=int, default=16, help="substeps per timed block (one control step)")
     parser.add_argument("--reps", type=int, default=5, help="timed repetitions of each block")
+    parser.add_argument("--peer", action="store_true", help="also time MuJoCo Warp (same N) and MuJoCo C (1 core)")
+    parser.add_argument("--check", action="store_true", help="compare the reference rollout on this device and the CPU")
+    parser.add_argument("--write-reference", action="store_true",
+                        help="(re)write bench/reference_rollout_cpu.npz from a CPU run, then exit")
     parser.add_argument("--out", default=os.path.join(REPO, "bench"), help="folder for the JSON result")
     args = parser.parse_args(argv)
     device = wp.get_device(args.device)
     spec = load_usd_asset()
+    if args.write_reference:
+        path = os.path.join(REPO, "bench", "reference_rollout_cpu.npz")
+        np.savez_compressed(path + ".tmp.npz", **reference_rollout(spec, "cpu"))
+        os.replace(path + ".tmp.npz", path)
+        print("wrote", path)
+        return
     name = torch.cuda.get_device_name(wp.device_to_torch(device)) if device.is_cuda else platform.processor() or "cpu"
     report = {
         "date": datetime.date.today().isoformat(),
         "gpu": name if device.is_cuda else None,
-        "device": f"{device.alias} ({name}, {os.cpu_count()} cores)" if not device.is_cuda else f"{device.alias} ({name})",
-        "command": "python " + " ".join([os.path.relpath(__file__, REPO)] + (argv if argv is not None else sys.argv[1:])),
+        "device": f"{device.alias} ({name})" if device.is_cuda else f"cpu ({name}, {os.cpu_count()} cores)",
+        "command": "python " + " ".join([os.path.relpath(os.path.abspath(__file__), REPO)]
+                                        + (argv if argv is not None else sys.argv[1:])),
         "warp": wp.__version__,
         "dt": 1.0 / 480.0,
         "substeps_per_block": args.substeps,
         "results": [],
     }
+    peer = None
+    if args.peer:
+        sys.path.insert(0, os.path.join(REPO, "scripts"))
+        import peer_mujoco
+
+        from gaitwarp.sim.mjcf_export import spec_to_mjcf
+
+        peer, mjcf = peer_mujoco, spec_to_mjcf(spec)
+        report["peer_mujoco_c_steps_per_s"] = peer.time_mujoco_c(mjcf)["steps_per_s"]
     for n in args.agents:
         r = bench_one(spec, n, device, args.substeps, args.reps)
+        if peer is not None:
+            p = peer.time_mujoco_warp(mjcf, n, substeps=args.substeps, reps=args.reps, device=device.alias)
+            r["peer_mujoco_warp_agent_substeps_per_s"] = p["agent_substeps_per_s"]
+            r["ratio_ours_to_peer"] = r["agent_substeps_per_s"] / p["agent_substeps_per_s"]
         report["results"].append(r)
-        print(f"N={n:6d}  full {r['agent_substeps_per_s']:12.0f}  physics {r['physics_only_agent_substeps_per_s']:12.0f}  "
-              f"muscles {r['muscles_only_agent_substeps_per_s']:12.0f} agent-substeps/s  "
-              f"recondition {r['recondition_all_ms']:.1f} ms", flush=True)
+        line = (f"N={n:6d}  full {r['agent_substeps_per_s']:11.0f}  physics {r['physics_only_agent_substeps_per_s']:11.0f}  "
+                f"muscles {r['muscles_only_agent_substeps_per_s']:11.0f} agent-substeps/s  "
+                f"recondition({r['recondition_agents']}) {r['recondition_ms']:.1f} ms")
+        if peer is not None:
+            line += f"  peer {r['peer_mujoco_warp_agent_substeps_per_s']:11.0f}  ratio {r['ratio_ours_to_peer']:.2f}"
+        print(line, flush=True)
+        print("   stage ms:", {k: round(v, 4) for k, v in r["stage_ms"].items()}, flush=True)
+    if args.check and device.is_cuda:
+        here = reference_rollout(spec, device.alias)
+        cpu = reference_rollout(spec, "cpu")
+        report["cpu_vs_device_max_abs_diff"] = compare_rollouts(here, cpu)
+        committed = os.path.join(REPO, "bench", "reference_rollout_cpu.npz")
+        if os.path.exists(committed):
+            report["device_vs_committed_cpu_reference_max_abs_diff"] = compare_rollouts(here, dict(np.load(committed)))
+        print("cpu vs device:", report["cpu_vs_device_max_abs_diff"], flush=True)
     os.makedirs(args.out, exist_ok=True)
     tag = "cuda" if device.is_cuda else "cpu"
     path = os.path.join(args.out, f"sim_{tag}_{report['date']}.json")

@@ -1,0 +1,67 @@
+"""A short, fully seeded rollout used to check that the CPU and the GPU compute the same thing.
+
+Agents with random (valid) anatomies stand, driven by a random-weight muscle network toward random PD
+targets, for ``substeps`` substeps. ``tests/test_reference_rollout.py`` checks that the CPU reproduces
+``bench/reference_rollout_cpu.npz``; ``scripts/bench_sim.py --check`` runs the same rollout on the GPU
+and compares with it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+import warp as wp
+
+from ..learn.muscle_net import MuscleCoordinationNetwork
+from .builder import build_model
+from .conditions import Conditions, ConditionLayout
+from .muscle_control import MuscleNetworkController, network_input_size
+from .simulator import Simulator
+from .spec import MusculoskeletonSpec
+
+ROLLOUT_AGENTS = 4
+ROLLOUT_SUBSTEPS = 48
+"""0.1 s at 480 Hz: long enough to exercise contacts, muscles and the network, short enough that float32
+differences between devices stay at rounding level."""
+
+
+def uniform_conditions(layout: ConditionLayout, count: int, generator: torch.Generator) -> Conditions:
+    """Conditions drawn uniformly in their valid ranges (on the CPU)."""
+    fields = {}
+    for field in ("gait", "skeleton", "torsion", "muscle_length", "muscle_force"):
+        lo = torch.as_tensor(layout.lower[field], dtype=torch.float32)
+        hi = torch.as_tensor(layout.upper[field], dtype=torch.float32)
+        fields[field] = lo + torch.rand((count, lo.shape[0]), generator=generator) * (hi - lo)
+    return Conditions(**fields)
+
+
+def reference_rollout(spec: MusculoskeletonSpec, device: str, *, agents: int = ROLLOUT_AGENTS,
+                      substeps: int = ROLLOUT_SUBSTEPS, seed: int = 0) -> dict[str, np.ndarray]:
+    """Runs the seeded rollout on ``device``; returns host arrays (root trajectory, final state and muscles)."""
+    generator = torch.Generator().manual_seed(seed)
+    layout = ConditionLayout.from_spec(spec)
+    conditions = uniform_conditions(layout, agents, generator)
+    sim = Simulator(build_model(spec, agents, device=device, conditions=conditions))
+    torch.manual_seed(seed)
+    network = MuscleCoordinationNetwork(network_input_size(sim), spec.muscle_count)
+    network.to(wp.device_to_torch(sim.device))
+    controller = MuscleNetworkController(sim, network)
+    targets = 0.1 * (2.0 * torch.rand(tuple(controller.target_q.shape), generator=generator) - 1.0)
+    wp.to_torch(controller.target_q).copy_(targets)
+    root = []
+    for _ in range(substeps):
+        sim.step(controller=controller)
+        root.append(sim.torch("body_q")[:, 0].cpu().numpy().copy())
+    return {
+        "root_trajectory": np.stack(root),
+        "body_q": sim.torch("body_q").cpu().numpy(),
+        "joint_q": sim.torch("joint_q").cpu().numpy(),
+        "activation": sim.torch("activation").cpu().numpy(),
+        "tension": sim.torch("tension").cpu().numpy(),
+        "diverged": sim.torch("diverged").cpu().numpy(),
+    }
+
+
+def compare_rollouts(a: dict[str, np.ndarray], b: dict[str, np.ndarray]) -> dict[str, float]:
+    """Largest absolute difference of each array (positions in m, activations, tensions in N)."""
+    return {k: float(np.abs(a[k].astype(np.float64) - b[k].astype(np.float64)).max()) for k in a}

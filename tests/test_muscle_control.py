@@ -1,0 +1,71 @@
+"""The muscle-network controller inside the substep, and the seeded CPU reference rollout."""
+
+import pathlib
+
+import numpy as np
+import torch
+import warp as wp
+
+from gaitwarp.learn.muscle_net import MuscleCoordinationNetwork
+from gaitwarp.sim.builder import build_model, pd_damping
+from gaitwarp.sim.muscle_control import NETWORK_INPUT_SCALE, MuscleNetworkController, network_input_size
+from gaitwarp.sim.reference_rollout import compare_rollouts, reference_rollout
+from gaitwarp.sim.simulator import Simulator
+
+REFERENCE = pathlib.Path(__file__).resolve().parents[1] / "bench" / "reference_rollout_cpu.npz"
+
+
+def test_forward_into_equals_forward_and_bounds():
+    torch.manual_seed(0)
+    net = MuscleCoordinationNetwork(40, 7, hidden=(16, 16))
+    x = 5.0 * torch.randn(9, 40)
+    out = net.forward_into(x, net.buffers_for(9, torch.device("cpu")))
+    torch.testing.assert_close(out, net(x), rtol=0, atol=0)
+    assert float(out.min()) >= 0.0 and float(out.max()) < 1.0
+    assert float((out == 0).float().mean()) > 0.05  # relu(tanh) really clips negative pre-activations
+
+
+def test_controller_input_and_excitations(spec):
+    sim = Simulator(build_model(spec, 2, device="cpu"))
+    torch.manual_seed(1)
+    net = MuscleCoordinationNetwork(network_input_size(sim), spec.muscle_count)
+    ctl = MuscleNetworkController(sim, net)
+    D = sim.msm.dof_count
+    gen = torch.Generator().manual_seed(2)
+    target = 0.2 * torch.rand((2, D - 6), generator=gen)
+    wp.to_torch(ctl.target_q).copy_(target)
+    sim.torch("joint_q")[:, 7:] = 0.1 * torch.rand((2, D - 6), generator=gen)
+    sim.torch("joint_qd")[:, 6:] = torch.rand((2, D - 6), generator=gen)
+    import newton
+
+    newton.eval_fk(sim.model, sim.state.joint_q, sim.state.joint_qd, sim.state)
+    sim.eval_muscles()
+    sim.eval_jacobians()
+    ctl(sim)
+    # Hand-built tau_des from the skeleton file's kp (kd = sqrt(2 kp)); DoF order = body order.
+    kp = np.concatenate([spec.joint_kp[b, :spec.joint_dof_count[b]] for b in range(1, spec.body_count)])
+    kd = np.array([pd_damping(k) for k in kp])
+    q = sim.torch("joint_q")[:, 7:].numpy()
+    qd = sim.torch("joint_qd")[:, 6:].numpy()
+    tau = kp * (target.numpy() - q) - kd * qd
+    np.testing.assert_allclose(wp.to_torch(ctl.desired_torque).numpy(), tau, rtol=1e-5, atol=1e-4)
+    x = wp.to_torch(ctl.network_input).numpy()
+    N = sim.torch("jta").shape[1]
+    np.testing.assert_allclose(x[:, :N], sim.torch("jta").numpy() / NETWORK_INPUT_SCALE, rtol=1e-6)
+    np.testing.assert_allclose(x[:, N:], (tau - sim.torch("jtp")[:, 6:].numpy()) / NETWORK_INPUT_SCALE,
+                               rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(sim.torch("muscle_excitation"), net(torch.as_tensor(x)), rtol=1e-6, atol=1e-6)
+
+
+def test_cpu_reproduces_the_reference_rollout(spec):
+    """The seeded rollout the GPU benchmark compares against (regenerate with --write-reference when physics
+    changes on purpose: python scripts/bench_sim.py --device cpu --agents 1 --write-reference)."""
+    rollout = reference_rollout(spec, "cpu")
+    assert rollout["diverged"].sum() == 0
+    assert np.isfinite(rollout["body_q"]).all()
+    # The network really drives the muscles.
+    assert rollout["activation"].mean() > 0.01
+    diff = compare_rollouts(rollout, dict(np.load(REFERENCE)))
+    assert diff["root_trajectory"] < 1e-4, diff
+    assert diff["body_q"] < 1e-4, diff
+    assert diff["tension"] < 1e-2, diff
