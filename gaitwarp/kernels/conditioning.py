@@ -109,18 +109,45 @@ def condition_muscle_force(
     muscle_f0_out[agent, m] = ref_f0[m] * muscle_force_ratio[agent, m]
 
 
+@wp.func
+def anchored_point(body_q: wp.array[wp.transform], body_scale: wp.array2d[wp.vec3], anchor_body: wp.array2d[int],
+                   anchor_weight: wp.array2d[float], anchor_local: wp.array2d[wp.vec3], body_count: int, agent: int,
+                   w: int):
+    """World position of waypoint w of an agent: the weighted sum of its scaled anchors."""
+    p = wp.vec3(0.0)
+    for k in range(2):
+        b = anchor_body[w, k]
+        if b >= 0:
+            x = wp.transform_point(body_q[agent * body_count + b], wp.cw_mul(anchor_local[w, k], body_scale[agent, b]))
+            p += anchor_weight[w, k] * x
+    return p
+
+
 @wp.kernel
 def condition_rest_length(
     agent_ids: wp.array[int],
     muscle_length_ratio: wp.array2d[float],
-    zero_pose_length: wp.array2d[float],
+    body_count: int,
+    muscle_waypoint_start: wp.array[int],
+    anchor_body: wp.array2d[int],
+    anchor_weight: wp.array2d[float],
+    anchor_local: wp.array2d[wp.vec3],
+    body_scale: wp.array2d[wp.vec3],
+    zero_pose_body_q: wp.array[wp.transform],
     # outputs
     muscle_l_mt0_out: wp.array2d[float],
 ):
     """Contracture: rest length l_mt0 [m] = the agent's own zero-pose path length x ratio, [agents, muscles]."""
     i, m = wp.tid()
     agent = agent_ids[i]
-    muscle_l_mt0_out[agent, m] = zero_pose_length[agent, m] * muscle_length_ratio[agent, m]
+    length = float(0.0)
+    first = muscle_waypoint_start[m]
+    p = anchored_point(zero_pose_body_q, body_scale, anchor_body, anchor_weight, anchor_local, body_count, agent, first)
+    for w in range(first + 1, muscle_waypoint_start[m + 1]):
+        q = anchored_point(zero_pose_body_q, body_scale, anchor_body, anchor_weight, anchor_local, body_count, agent, w)
+        length += wp.length(q - p)
+        p = q
+    muscle_l_mt0_out[agent, m] = length * muscle_length_ratio[agent, m]
 
 
 @wp.kernel

@@ -172,6 +172,8 @@ class MusculoskeletalModel:
     """True if the joints have Newton position actuators (kp from the skeleton file), for tests."""
     conditions: Conditions | None = None
     """The conditions last written (on the model's device)."""
+    _scratch: tuple | None = None
+    """Zero-pose state and agent mask reused by :meth:`write_conditions` (allocated on first use)."""
 
     @property
     def device(self):
@@ -225,19 +227,20 @@ class MusculoskeletalModel:
             wp_ids, wp.from_torch(c.muscle_force.contiguous()), r.f0], outputs=[mm.muscle_f0])
         wp.launch(kc.reset_zero_pose, dim=n, device=device, inputs=[
             wp_ids, self.coord_count, self.dof_count, r.root_position], outputs=[m.joint_q, m.joint_qd])
-        mask = wp.zeros(self.agent_count, dtype=bool, device=device)
+        if self._scratch is None:
+            self._scratch = (m.state(), wp.zeros(self.agent_count, dtype=bool, device=device))
+        scratch, mask = self._scratch
         mask_t = wp.to_torch(mask)
+        mask_t.zero_()
         mask_t[ids.long()] = True
-        scratch = m.state()
         newton.eval_fk(m, m.joint_q, m.joint_qd, scratch, mask=mask)
         wp.launch(kc.lift_to_ground, dim=n, device=device, inputs=[
             wp_ids, self.body_count, self.shape_count, self.coord_count, r.ground_clearance, r.contact_bodies,
             r.body_shape, scratch.body_q, m.shape_scale], outputs=[m.joint_q])
         newton.eval_fk(m, m.joint_q, m.joint_qd, scratch, mask=mask)
-        scratch_muscles = self.muscle_state()
-        self.eval_muscle_paths(scratch, scratch_muscles, force_velocity=False)
         wp.launch(kc.condition_rest_length, dim=(n, self.muscle_count), device=device, inputs=[
-            wp_ids, wp.from_torch(c.muscle_length.contiguous()), scratch_muscles.length], outputs=[mm.muscle_l_mt0])
+            wp_ids, wp.from_torch(c.muscle_length.contiguous()), self.body_count, mm.muscle_waypoint_start,
+            mm.anchor_body, mm.anchor_weight, mm.anchor_local, mm.body_scale, scratch.body_q], outputs=[mm.muscle_l_mt0])
 
     def muscle_state(self) -> MuscleState:
         """A new, zeroed :class:`MuscleState` for all agents (like ``newton.Model.state()``)."""

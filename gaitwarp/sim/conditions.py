@@ -112,19 +112,24 @@ class Conditions:
         return Conditions(*(getattr(self, f)[idx] for f in FIELDS))
 
     def validate(self, layout: ConditionLayout) -> None:
-        """Raises ``ValueError`` naming the first bad value (field, agent, condition) and its valid range."""
+        """Raises ``ValueError`` naming the first bad value (field, agent, condition) and its valid range.
+
+        The check runs on the tensors' device; only a failing check copies values to the host.
+        """
         for field in FIELDS:
             value = getattr(self, field)
             lo, hi = layout.lower[field], layout.upper[field]
             if value.ndim != 2 or value.shape[1] != lo.shape[0] or value.shape[0] != self.agent_count:
                 raise ValueError(f"conditions.{field} has shape {tuple(value.shape)}, expected "
                                  f"[{self.agent_count}, {lo.shape[0]}]")
-            v = value.detach().to("cpu", torch.float64).numpy()
+            lo_t = torch.as_tensor(lo, dtype=torch.float32, device=value.device)
+            hi_t = torch.as_tensor(hi, dtype=torch.float32, device=value.device)
             # Ranges are float64 in the asset and the values float32: allow float32 rounding at the bounds.
-            tol = 1e-6 * np.maximum(1.0, np.abs(v))
-            bad = ~np.isfinite(v) | (v < lo - tol) | (v > hi + tol)
-            if bad.any():
-                agent, col = map(int, np.argwhere(bad)[0])
+            tol = 1e-6 * torch.clamp(value.abs(), min=1.0)
+            bad = ~torch.isfinite(value) | (value < lo_t - tol) | (value > hi_t + tol)
+            if bool(bad.any()):
+                agent, col = map(int, torch.nonzero(bad)[0])
                 name = layout.column_names[field][col]
-                raise ValueError(f"conditions.{field}[{agent}, {col}] ({name!r}) = {v[agent, col]:.6g} is outside "
+                v = float(value[agent, col])
+                raise ValueError(f"conditions.{field}[{agent}, {col}] ({name!r}) = {v:.6g} is outside "
                                  f"its valid range [{lo[col]}, {hi[col]}]")

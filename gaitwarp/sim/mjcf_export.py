@@ -102,8 +102,8 @@ FOOT_ROLLING_FRICTION = 0.0001
 
 
 def _f(*values) -> str:
-    """Space-separated shortest round-trip decimal form of floats (exact in float64)."""
-    return " ".join(repr(float(v)) for v in values)
+    """Space-separated floats with 12 significant digits (relative error < 1e-12, far below float32)."""
+    return " ".join(f"{float(v):.12g}" for v in values)
 
 
 def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -177,7 +177,7 @@ def spec_to_mjcf(spec: MusculoskeletonSpec, *, ground_clearance: float = 0.0, ti
     compiler = ET.SubElement(root, "compiler", angle="radian", autolimits="true", inertiafromgeom="false")
     # Lengthranges are set per actuator below; never let the compiler simulate to find them.
     ET.SubElement(compiler, "lengthrange", mode="none")
-    ET.SubElement(root, "option", timestep=repr(float(timestep)), gravity="0 -9.81 0", integrator="implicitfast")
+    ET.SubElement(root, "option", timestep=_f(timestep), gravity="0 -9.81 0", integrator="implicitfast")
     world = ET.SubElement(root, "worldbody")
     # A plane's normal is its local z: turn it to +y (Y up).
     friction = _f(FOOT_FRICTION, FOOT_TORSIONAL_FRICTION, FOOT_ROLLING_FRICTION)
