@@ -42,6 +42,8 @@ class SimulatorConfig:
     """MuJoCo constraint rows per world (contacts and joint limits)."""
     nconmax: int = 64
     """MuJoCo contacts per world."""
+    solver_options: dict = dataclasses.field(default_factory=dict)
+    """Further keyword options of ``newton.solvers.SolverMuJoCo`` (e.g. ``iterations``, ``cone``)."""
 
 
 class Simulator:
@@ -58,7 +60,8 @@ class Simulator:
         self.model = msm.model
         self.device = msm.device
         A, M = msm.agent_count, msm.muscle_count
-        self.solver = newton.solvers.SolverMuJoCo(self.model, njmax=self.config.njmax, nconmax=self.config.nconmax)
+        self.solver = newton.solvers.SolverMuJoCo(self.model, njmax=self.config.njmax, nconmax=self.config.nconmax,
+                                                  **self.config.solver_options)
         self.state = self.model.state()
         self._state_next = self.model.state()
         self.control = self.model.control()
