@@ -15,13 +15,22 @@ Skeleton (exact, checked against ``newton.eval_fk`` in ``tests/test_mjcf_export.
   ``R(x, q0) R(y, q1) R(z, q2)`` intrinsically, as Newton's D6 joint. The joint frame is world-aligned at the
   zero pose, so its axis ``e_k`` is ``R_body^T e_k`` in the child body frame. ``qpos`` is then our
   ``joint_q`` except for the free joint's quaternion, which MuJoCo stores (w, x, y, z) and Newton (x, y, z, w).
-* Armature :data:`~gaitwarp.sim.builder.JOINT_ARMATURE` and the spec's damping on every rotational DoF; joint
-  limits with MuJoCo's default ``solreflimit``/``solimplimit`` (what ``SolverMuJoCo`` passes for ours).
+* Armature :data:`~gaitwarp.sim.builder.JOINT_ARMATURE` and the spec's damping on every rotational DoF.
+  Joint limits: ``SolverMuJoCo`` does not keep MuJoCo's default ``solreflimit``; at start-up it turns Newton's
+  force-space limit gains (:data:`JOINT_LIMIT_KE`, :data:`JOINT_LIMIT_KD`) into a per-joint solref scaled by
+  the DoF's ``dof_invweight0`` (soft: time constants 0.04-1.1 s, damping ratios 0.02-0.11). Its saved MJCF
+  (``save_to_mjcf``) omits this, the live model has it; we write the same values (:func:`_newton_limit_solref`,
+  checked against ``solver.mjw_model.jnt_solref``). For the reference anatomy only: Newton recomputes them
+  per world after re-conditioning.
+* Options as ``SolverMuJoCo``'s: ``implicitfast``, Newton solver, MuJoCo's default iterations/tolerances,
+  multi-CCD disabled.
 * Only foot boxes collide, and only with the plane: feet ``contype=0 conaffinity=1``, plane
   ``contype=1 conaffinity=0`` (a pair collides if ``contype_a & conaffinity_b or contype_b & conaffinity_a``,
   so foot-foot pairs never do); other boxes ``contype=conaffinity=0``. Friction
   :data:`~gaitwarp.sim.builder.FOOT_FRICTION` with Newton's torsional/rolling defaults (unused at condim 3).
   The boxes carry no mass (``inertiafromgeom="false"``); each body has its explicit diagonal inertia.
+  (``SolverMuJoCo`` also gives geoms Newton's contact ``gap`` of 0.1 m: MuJoCo keeps contacts within it as
+  inactive ones, no force; we leave it at 0.)
 
 Muscles (rigid tendon): one site per waypoint and one ``<spatial>`` tendon through a muscle's sites, so the
 tendon length is our path length ``L``. MuJoCo sites are fixed on one body and cannot blend two bodies as
@@ -68,10 +77,12 @@ import os
 import tempfile
 import xml.etree.ElementTree as ET
 
+import mujoco
+import newton
 import numpy as np
 
 from ..kernels import hill
-from .builder import FOOT_FRICTION, JOINT_ARMATURE
+from .builder import FOOT_FRICTION, GROUND_CLEARANCE, JOINT_ARMATURE
 from .muscle_layout import compute_anchors, quat_to_matrix
 from .spec import JointType, MusculoskeletonSpec
 
@@ -99,6 +110,31 @@ FOOT_TORSIONAL_FRICTION = 0.005
 
 FOOT_ROLLING_FRICTION = 0.0001
 """Rolling friction of the contacts (Newton's ShapeConfig default; only used with condim 6)."""
+
+_NEWTON_DOF_DEFAULTS = newton.ModelBuilder.JointDofConfig(axis=(1.0, 0.0, 0.0))
+
+JOINT_LIMIT_KE = float(_NEWTON_DOF_DEFAULTS.limit_ke)
+"""Joint-limit stiffness of our Newton joints [N m/rad] (Newton's ``JointDofConfig`` default; the builder keeps it)."""
+
+JOINT_LIMIT_KD = float(_NEWTON_DOF_DEFAULTS.limit_kd)
+"""Joint-limit damping of our Newton joints [N m s/rad] (Newton's ``JointDofConfig`` default)."""
+
+_MJ_MINVAL = 1e-15
+"""MuJoCo's ``mjMINVAL``."""
+
+
+def _newton_limit_solref(ke: float, kd: float, invweight0: float, dmax: float) -> tuple[float, float]:
+    """The ``solreflimit`` (timeconst, dampratio) that ``SolverMuJoCo`` gives a hinge with Newton limit gains.
+
+    Newton's limit gains are force-space; MuJoCo scales a constraint's stiffness by the DoF's inverse weight,
+    ``k_eff = k / (invweight0 (1 - dmax))``, so Newton pre-scales by ``invweight0 (1 - dmax)`` and converts
+    the direct pair with ``timeconst = 2 / kd'``, ``dampratio = kd' / 2 sqrt(1 / ke')``
+    (``_update_jnt_solref`` and ``kernels.convert_solref`` in ``newton/_src/solvers/mujoco``).
+    """
+    factor = invweight0 * (1.0 - dmax) if invweight0 > 0.0 and dmax < 1.0 else 1.0
+    ke_direct = max(ke * factor, _MJ_MINVAL)
+    kd_direct = max(kd * factor, _MJ_MINVAL)
+    return 2.0 / kd_direct, kd_direct / 2.0 * float(np.sqrt(1.0 / ke_direct))
 
 
 def _f(*values) -> str:
@@ -148,15 +184,20 @@ def _check_depth_first(spec: MusculoskeletonSpec) -> None:
         raise ValueError(f"bodies are not in depth-first pre-order (MuJoCo's body and DoF order): {order}")
 
 
-def spec_to_mjcf(spec: MusculoskeletonSpec, *, ground_clearance: float = 0.0, timestep: float = TIMESTEP,
+def spec_to_mjcf(spec: MusculoskeletonSpec, *, ground_clearance: float = GROUND_CLEARANCE, timestep: float = TIMESTEP,
+                 joint_limit_ke: float | None = JOINT_LIMIT_KE, joint_limit_kd: float | None = JOINT_LIMIT_KD,
                  model_name: str = "gaitwarp") -> str:
     """MJCF text of the reference model (see the module docstring for the mapping).
 
     Args:
         spec: The reference model (e.g. :func:`gaitwarp.sim.usd_asset.load_usd_asset`).
-        ground_clearance: Height [m] of the lowest foot-box corner above the plane in the zero pose
-            (:data:`gaitwarp.sim.builder.GROUND_CLEARANCE` for the builder's standing pose).
+        ground_clearance: Height [m] of the lowest foot-box corner above the plane in the zero pose; the
+            default is the builder's standing pose (:data:`gaitwarp.sim.builder.GROUND_CLEARANCE`).
         timestep: MuJoCo ``option/timestep`` [s].
+        joint_limit_ke: Joint-limit stiffness [N m/rad] written as each hinge's ``solreflimit`` the way
+            ``SolverMuJoCo`` converts Newton's limits (:func:`_newton_limit_solref`); None (or
+            ``joint_limit_kd`` None) leaves MuJoCo's default ``solreflimit = (0.02, 1)``.
+        joint_limit_kd: Joint-limit damping [N m s/rad].
         model_name: The ``<mujoco model=...>`` name.
 
     Returns:
@@ -177,7 +218,9 @@ def spec_to_mjcf(spec: MusculoskeletonSpec, *, ground_clearance: float = 0.0, ti
     compiler = ET.SubElement(root, "compiler", angle="radian", autolimits="true", inertiafromgeom="false")
     # Lengthranges are set per actuator below; never let the compiler simulate to find them.
     ET.SubElement(compiler, "lengthrange", mode="none")
-    ET.SubElement(root, "option", timestep=_f(timestep), gravity="0 -9.81 0", integrator="implicitfast")
+    option = ET.SubElement(root, "option", timestep=_f(timestep), gravity="0 -9.81 0", integrator="implicitfast")
+    # SolverMuJoCo's default (MuJoCo 3.17 enables multi-CCD unless disabled); box-plane contacts do not use it.
+    ET.SubElement(option, "flag", multiccd="disable")
     world = ET.SubElement(root, "worldbody")
     # A plane's normal is its local z: turn it to +y (Y up).
     friction = _f(FOOT_FRICTION, FOOT_TORSIONAL_FRICTION, FOOT_ROLLING_FRICTION)
@@ -260,6 +303,16 @@ def spec_to_mjcf(spec: MusculoskeletonSpec, *, ground_clearance: float = 0.0, ti
                       force=_f(spec.muscle_f0[m] * np.cos(spec.muscle_pennation[m])),
                       lengthrange=_f(*lengthrange), range=_f(r0, r1), lmin=_f(MUSCLE_LMIN), lmax=_f(MUSCLE_LMAX),
                       vmax=_f(vmax), fpmax=_f(MUSCLE_FPMAX), fvmax=_f(MUSCLE_FVMAX), timeconst=timeconst)
+    if joint_limit_ke is not None and joint_limit_kd is not None:
+        # dof_invweight0 comes from MuJoCo's compiler (mj_setConst at qpos0): compile once without the limit
+        # solref, then write each hinge's (it does not change invweight0).
+        compiled = mujoco.MjModel.from_xml_string(ET.tostring(root, encoding="unicode"))
+        for joint_el in root.iter("joint"):
+            j = compiled.joint(joint_el.get("name")).id
+            solref = _newton_limit_solref(joint_limit_ke, joint_limit_kd,
+                                          float(compiled.dof_invweight0[compiled.jnt_dofadr[j]]),
+                                          float(compiled.jnt_solimp[j, 1]))
+            joint_el.set("solreflimit", _f(*solref))
     ET.indent(root)
     return ET.tostring(root, encoding="unicode") + "\n"
 
