@@ -72,6 +72,7 @@ class Simulator:
         self.muscle_state = msm.muscle_state()
         self.muscle_excitation = zeros((A, M))
         """Control: muscle excitations in [0, 1], [A, M]; write through :meth:`torch` for zero-copy."""
+        self._reset_mask = zeros(A, bool)
         self.diverged = zeros(A, wp.int32)
         """Per-agent ``health.DIVERGED_*`` bits, set on the device during :meth:`step`, cleared by :meth:`reset`."""
         self.reset()
@@ -104,27 +105,37 @@ class Simulator:
         self.solver.notify_model_changed(CONDITION_MODEL_FLAGS)
         self.reset(agents)
 
-    def reset(self, agents=None) -> None:
-        """Puts ``agents`` (all if None) back in their standing zero pose at rest with zero activation."""
+    def reset(self, agents=None, *, joint_q: torch.Tensor | None = None, joint_qd: torch.Tensor | None = None) -> None:
+        """Puts agents in a given pose (standing zero pose by default) with zero activation, excitation and flags.
+
+        Args:
+            agents: Agent indices, a bool mask [A], or None for all. A mask causes no host synchronisation.
+            joint_q: Poses [A, coords] whose rows are taken for the reset agents; their standing zero pose if None.
+            joint_qd: Velocities [A, dofs] likewise; zero if None.
+        """
         A = self.msm.agent_count
         torch_device = wp.device_to_torch(self.device)
         if agents is None:
-            ids = torch.arange(A, device=torch_device)
+            mask = torch.ones(A, dtype=torch.bool, device=torch_device)
+        elif torch.is_tensor(agents) and agents.dtype == torch.bool:
+            mask = agents.to(torch_device)
         else:
-            ids = torch.as_tensor(agents, device=torch_device).long()
+            mask = torch.zeros(A, dtype=torch.bool, device=torch_device)
+            mask[torch.as_tensor(agents, device=torch_device).long()] = True
+        rows = mask[:, None]
         q, qd = self.torch("joint_q"), self.torch("joint_qd")
-        q[ids] = wp.to_torch(self.model.joint_q).view(A, -1)[ids]
-        qd[ids] = 0.0
-        mask = wp.zeros(A, dtype=bool, device=self.device)
-        wp.to_torch(mask)[ids] = True
-        newton.eval_fk(self.model, self.state.joint_q, self.state.joint_qd, self.state, mask=mask)
-        self.torch("activation")[ids] = 0.0
-        self.torch("muscle_excitation")[ids] = 0.0
-        if self.msm.pd_actuated:
-            self.torch("joint_target_q")[ids] = 0.0
-        self.torch("diverged")[ids] = 0
+        new_q = wp.to_torch(self.model.joint_q).view(A, -1) if joint_q is None else joint_q
+        q.copy_(torch.where(rows, new_q, q))
+        qd.copy_(torch.where(rows, 0.0 if joint_qd is None else joint_qd, qd))
+        wp.to_torch(self._reset_mask).copy_(mask)
+        newton.eval_fk(self.model, self.state.joint_q, self.state.joint_qd, self.state, mask=self._reset_mask)
+        names = ["activation", "muscle_excitation", "diverged"] + (["joint_target_q"] if self.msm.pd_actuated else [])
+        for name in names:
+            view = self.torch(name)
+            view.masked_fill_(mask.view(-1, *([1] * (view.ndim - 1))), 0)
         self.eval_muscles()
-        self.torch("tension")[ids] = self.torch("passive_tension")[ids]
+        tension = self.torch("tension")
+        tension.copy_(torch.where(rows, self.torch("passive_tension"), tension))
 
     # --- the substep ----------------------------------------------------------------------------------------
     def eval_muscles(self) -> None:
