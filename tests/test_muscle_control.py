@@ -69,3 +69,39 @@ def test_cpu_reproduces_the_reference_rollout(spec):
     assert diff["root_trajectory"] < 1e-4, diff
     assert diff["body_q"] < 1e-4, diff
     assert diff["tension"] < 1e-2, diff
+
+
+def test_muscle_regression_realises_the_desired_torque(spec):
+    """Trained on rollout tuples, the network's activations produce the desired torque far better than at start."""
+    from gaitwarp.learn.muscle_training import MuscleNetworkTrainer, MuscleTrainingConfig, muscle_torque_error
+
+    sim = Simulator(build_model(spec, 4, device="cpu"))
+    torch.manual_seed(3)
+    net = MuscleCoordinationNetwork(network_input_size(sim), spec.muscle_count, hidden=(64, 64))
+    ctl = MuscleNetworkController(sim, net)
+    lay = sim.msm.moment_arm_layout
+    trainer = MuscleNetworkTrainer(net, lay.entry_muscle, lay.entry_dof, sim.msm.dof_count,
+                                   MuscleTrainingConfig(lr=1e-3, batch_size=32, epochs=100, regularization=1e-4))
+    gen = torch.Generator().manual_seed(4)
+    for _ in range(24):  # varied poses and small PD targets
+        wp.to_torch(ctl.target_q).copy_(0.05 * (2 * torch.rand(tuple(ctl.target_q.shape), generator=gen) - 1))
+        sim.step(controller=ctl)
+        trainer.add(wp.to_torch(ctl.network_input))
+    x = trainer.buffer[:trainer.size]
+    # The torque error by hand for one row: J^T A a - (tau_des - J^T P), DoF by DoF.
+    a = net(x[:1])
+    err = muscle_torque_error(x[:1], a, trainer.entry_muscle, trainer.entry_dof, 50)
+    N = lay.entry_dof.shape[0]
+    by_hand = np.zeros(50)
+    for e in range(N):
+        by_hand[lay.entry_dof[e] - 6] += float(x[0, e]) * float(a[0, lay.entry_muscle[e]])
+    np.testing.assert_allclose(err[0].detach().numpy(), by_hand - x[0, N:].numpy(), rtol=1e-5, atol=1e-6)
+    # Desired torques that muscles can produce: those of random activations a* in [0, 0.3]. (PD torques of a
+    # falling body can exceed what the muscles can give, which would only measure saturation.)
+    a_star = 0.3 * torch.rand((x.shape[0], spec.muscle_count), generator=gen)
+    x[:, N:] = 0.0
+    x[:, N:] = muscle_torque_error(x, a_star, trainer.entry_muscle, trainer.entry_dof, 50)
+    before = float(trainer.loss(x)[1])
+    stats = trainer.train(torch.Generator().manual_seed(5))
+    after = float(trainer.loss(x)[1])
+    assert after < 0.5 * before, (before, after, stats)

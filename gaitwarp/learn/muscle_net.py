@@ -10,6 +10,9 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+NETWORK_INPUT_SCALE = 200.0
+"""Both halves of the network input are divided by this [N m] (Generative GaitNet)."""
+
 
 class MuscleCoordinationNetwork(nn.Module):
     """MLP from the network input row (see :mod:`gaitwarp.kernels.pd`) to muscle activations.

@@ -14,12 +14,9 @@ import torch
 import warp as wp
 
 from ..kernels import pd
-from ..learn.muscle_net import MuscleCoordinationNetwork
+from ..learn.muscle_net import NETWORK_INPUT_SCALE, MuscleCoordinationNetwork
 from .builder import pd_damping
 from .spec import JointType
-
-NETWORK_INPUT_SCALE = 200.0
-"""Both halves of the network input are divided by this [N m] (Generative GaitNet)."""
 
 
 def network_input_size(sim) -> int:
