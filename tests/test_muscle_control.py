@@ -89,7 +89,7 @@ def test_muscle_regression_realises_the_desired_torque(spec):
         trainer.add(wp.to_torch(ctl.network_input))
     x = trainer.buffer[:trainer.size]
     # The torque error by hand for one row: J^T A a - (tau_des - J^T P), DoF by DoF.
-    a = net(x[:1])
+    a = net(x[:1]).detach()
     err = muscle_torque_error(x[:1], a, trainer.entry_muscle, trainer.entry_dof, 50)
     N = lay.entry_dof.shape[0]
     by_hand = np.zeros(50)
