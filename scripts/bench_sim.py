@@ -66,6 +66,19 @@ def _time_block(fn, device, substeps: int, reps: int) -> float:
     return _seconds_per_call(lambda: [fn() for _ in range(substeps)], device, reps) / substeps
 
 
+def _command_line(args: list[str]) -> str:
+    """The command that reproduces this run (``--out`` only moves the file, so it is left out)."""
+    kept, skip = [], False
+    for a in args:
+        if skip:
+            skip = False
+        elif a == "--out":
+            skip = True
+        elif not a.startswith("--out="):
+            kept.append(a)
+    return " ".join(["python scripts/bench_sim.py", *kept])
+
+
 def bench_one(spec, agents: int, device, substeps: int, reps: int) -> dict:
     build_start = time.perf_counter()
     msm = build_model(spec, agents, device=device)
@@ -155,8 +168,7 @@ def main(argv=None):
         "date": datetime.date.today().isoformat(),
         "gpu": name if device.is_cuda else None,
         "device": f"{device.alias} ({name})" if device.is_cuda else f"cpu ({name}, {os.cpu_count()} cores)",
-        "command": "python " + " ".join([os.path.relpath(os.path.abspath(__file__), REPO)]
-                                        + (argv if argv is not None else sys.argv[1:])),
+        "command": _command_line(argv if argv is not None else sys.argv[1:]),
         "warp": wp.__version__,
         "dt": 1.0 / 480.0,
         "substeps_per_block": args.substeps,
