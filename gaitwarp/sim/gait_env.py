@@ -1,0 +1,312 @@
+"""The batched walking environment of the predictive gait simulator (Generative GaitNet), as a VecEnv.
+
+Per control step (30 Hz): the policy's action sets residual PD targets (x 0.04 rad) on top of the
+reference cycle at each agent's phase, plus a phase-speed term (x 0.001 per control step); then 16
+physics substeps at 480 Hz run the muscle network (PD desired torque -> activations), the muscles and the
+solver (one CUDA graph on the GPU). Observations, rewards and terminations are torch tensors on the
+simulation's device. Episodes end on a fall (pelvis or head too low, a diverged agent) or after
+``horizon`` control steps (a time-out). Ended agents restart on the reference cycle at a random phase
+without any host synchronisation; every ``recondition_interval`` control steps the agents that ended
+since the last round also get new anatomies from the sampler (one host synchronisation per round).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import newton
+import torch
+import warp as wp
+
+from ..learn.muscle_net import NETWORK_INPUT_SCALE, MuscleCoordinationNetwork
+from ..learn.ppo import VecEnv
+from ..learn.samplers import ConditionSampler
+from .builder import build_model
+from .muscle_control import MuscleNetworkController
+from .reference_motion import ReferenceMotion, leg_scale
+from .simulator import Simulator, SimulatorConfig
+from .spec import MusculoskeletonSpec
+
+FOOT_BODIES = ("TalusR", "TalusL")
+HEAD_BODY = "Head"
+
+
+@dataclasses.dataclass
+class GaitEnvConfig:
+    """Options of :class:`GaitEnv`; every field has a documented default."""
+
+    substeps: int = 16
+    """Physics substeps per control step (480 Hz / 30 Hz)."""
+    horizon: int = 300
+    """Control steps per episode before a time-out (10 s)."""
+    residual_scale: float = 0.04
+    """Policy action -> residual PD target [rad]."""
+    phase_speed_scale: float = 0.001
+    """Policy action -> extra phase per control step [cycles]."""
+    pelvis_fall_ratio: float = 0.6
+    """A fall: pelvis lower than this x its standing height."""
+    head_fall_ratio: float = 0.7
+    """A fall: head lower than this x its standing height."""
+    recondition_interval: int = 32
+    """Control steps between rounds that give ended agents new anatomies."""
+    velocity_window: float = 1.0
+    """Time constant [s] of the running average of forward velocity that the velocity reward reads."""
+    head_acceleration_weight: float = 0.02
+    """r_head = exp(-w |head linear acceleration [m/s^2]|^2 ...)."""
+    head_orientation_weight: float = 5.0
+    """... * exp(-w (head tilt [rad])^2)."""
+    velocity_weight: float = 10.0
+    """r_velocity = exp(-w (average forward velocity - target [m/s])^2)."""
+    step_weight: float = 40.0
+    """r_step = exp(-w |foot position - reference foot position|^2 [m^2]), pelvis-relative, both feet."""
+    metabolic_weight: float = 8.0
+    """r_metabolic = exp(-w mean(|activation|)^2) (Generative GaitNet)."""
+
+
+class GaitEnv(VecEnv):
+    """N agents learning to walk at their requested stride and cadence (rsl_rl-style VecEnv).
+
+    Args:
+        spec: The reference model.
+        num_envs: Number of agents.
+        reference: The reference cycle (:meth:`ReferenceMotion.from_bvh`).
+        network: The muscle-coordination network the substeps run (trained elsewhere).
+        sampler: Draws the anatomies and gait conditions of (re)started agents.
+        device: Warp device.
+        config: Options.
+        sim_config: Simulator options.
+        seed: Seed of the environment's own random numbers (phases, conditions).
+    """
+
+    def __init__(self, spec: MusculoskeletonSpec, num_envs: int, reference: ReferenceMotion,
+                 network: MuscleCoordinationNetwork, sampler: ConditionSampler, *, device: str | None = None,
+                 config: GaitEnvConfig | None = None, sim_config: SimulatorConfig | None = None, seed: int = 0):
+        self.config = config or GaitEnvConfig()
+        self.spec, self.reference, self.sampler = spec, reference, sampler
+        self.generator_device = wp.device_to_torch(wp.get_device(device))
+        self.generator = torch.Generator(device=self.generator_device).manual_seed(seed)
+        self.curriculum_level = 1.0
+        """Anatomy curriculum in [0, 1] for newly sampled conditions (the trainer raises it)."""
+        conditions = sampler.sample(num_envs, self.generator, level=self.curriculum_level)
+        self.msm = build_model(spec, num_envs, device=device, conditions=conditions)
+        self.sim = Simulator(self.msm, sim_config)
+        self.device = self.generator_device
+        if self.sim.device.is_cuda:
+            # All torch work of the environment on Warp's stream: ordered with the kernels, capturable.
+            torch.cuda.set_stream(wp.stream_to_torch(wp.get_stream(self.sim.device)))
+        self.network = network
+        self.controller = MuscleNetworkController(self.sim, network)
+        self.num_envs = num_envs
+        self.num_actions = self.msm.dof_count - 6 + 1
+        self.control_dt = self.config.substeps * self.sim.config.dt
+        self._head = spec.body_index(HEAD_BODY)
+        self._feet = torch.tensor([spec.body_index(n) for n in FOOT_BODIES], device=self.device)
+        lo = {f: torch.as_tensor(self.msm.condition_layout.lower[f], dtype=torch.float32, device=self.device)
+              for f in self.msm.condition_layout.lower}
+        hi = {f: torch.as_tensor(self.msm.condition_layout.upper[f], dtype=torch.float32, device=self.device)
+              for f in self.msm.condition_layout.upper}
+        self._condition_lo, self._condition_hi = lo, hi
+        self._muscle_columns = {
+            "muscle_length": torch.as_tensor(self.msm.condition_layout.muscle_length_conditioned, device=self.device),
+            "muscle_force": torch.as_tensor(self.msm.condition_layout.muscle_force_conditioned, device=self.device),
+        }
+        self.phase = torch.zeros(num_envs, device=self.device)
+        """Gait phase of each agent in cycles, [A] (the fractional part is the position in the cycle)."""
+        self.episode_step = torch.zeros(num_envs, dtype=torch.long, device=self.device)
+        self.episode_return = torch.zeros(num_envs, device=self.device)
+        self.average_velocity = torch.zeros(num_envs, device=self.device)
+        self._head_velocity = torch.zeros((num_envs, 3), device=self.device)
+        self._ended_since_round = torch.zeros(num_envs, dtype=torch.bool, device=self.device)
+        self._control_steps = 0
+        self._reference_state = self.msm.model.state()
+        self._graph = None
+        self.num_obs = self._observation().shape[1]
+
+    # --- conditions --------------------------------------------------------------------------------------
+    def _gait_scales(self):
+        c = self.msm.conditions
+        names = self.msm.condition_layout.skeleton_names
+        return c.gait[:, 0], c.gait[:, 1], c.skeleton[:, names.index("global")], leg_scale(c.skeleton, names)
+
+    def target_speed(self) -> torch.Tensor:
+        """Forward speed each agent is asked for [m/s], [A]: reference speed x stride x cadence x leg scale."""
+        stride, cadence, global_scale, leg_scale = self._gait_scales()
+        return self.reference.speed(stride, cadence, global_scale * leg_scale)
+
+    def _normalized_conditions(self) -> torch.Tensor:
+        c = self.msm.conditions
+        parts = []
+        for f in ("gait", "skeleton", "torsion", "muscle_length", "muscle_force"):
+            value, lo, hi = getattr(c, f), self._condition_lo[f], self._condition_hi[f]
+            if f in self._muscle_columns:
+                cols = self._muscle_columns[f]
+                value, lo, hi = value[:, cols], lo[cols], hi[cols]
+            parts.append(2.0 * (value - lo) / (hi - lo) - 1.0)
+        return torch.cat(parts, dim=1)
+
+    # --- observation ---------------------------------------------------------------------------------------
+    def _heading(self, body_q):
+        """Pelvis heading (rotation about +y) as the (cos, sin) of its yaw, [A, 2]."""
+        q = body_q[:, 0, 3:7]
+        forward = _quat_rotate(q, torch.tensor([0.0, 0.0, 1.0], device=q.device).expand(q.shape[0], 3))
+        yaw = torch.atan2(forward[:, 0], forward[:, 2])
+        return torch.cos(yaw), torch.sin(yaw)
+
+    def _to_heading_frame(self, v, cos, sin):
+        """Rotates world vectors [A, ..., 3] by -yaw about +y."""
+        c, s = cos.view(-1, *([1] * (v.ndim - 2))), sin.view(-1, *([1] * (v.ndim - 2)))
+        x, y, z = v[..., 0], v[..., 1], v[..., 2]
+        return torch.stack([c * x - s * z, y, s * x + c * z], dim=-1)
+
+    def _observation(self) -> torch.Tensor:
+        body_q, body_qd = self.sim.torch("body_q"), self.sim.torch("body_qd")
+        cos, sin = self._heading(body_q)
+        root = body_q[:, :1, :3] * torch.tensor([1.0, 0.0, 1.0], device=self.device)
+        position = self._to_heading_frame(body_q[:, :, :3] - root, cos, sin)
+        rot = _quat_to_matrix(body_q[:, :, 3:7])  # [A, B, 3, 3]
+        rot = self._to_heading_frame(rot.transpose(-1, -2), cos, sin).transpose(-1, -2)
+        six_d = rot[..., :2].reshape(self.num_envs, -1)
+        velocity = self._to_heading_frame(body_qd[:, :, :3], cos, sin)
+        angular = self._to_heading_frame(body_qd[:, :, 3:], cos, sin)
+        phase = 2.0 * math.pi * self.phase
+        return torch.cat([
+            position.reshape(self.num_envs, -1), six_d, velocity.reshape(self.num_envs, -1),
+            0.1 * angular.reshape(self.num_envs, -1), torch.sin(phase)[:, None], torch.cos(phase)[:, None],
+            self.sim.torch("jtp")[:, 6:] / NETWORK_INPUT_SCALE, self._normalized_conditions(),
+        ], dim=1)
+
+    # --- reward and termination ------------------------------------------------------------------------------
+    def _reference_pose(self):
+        stride, cadence, global_scale, leg_scale = self._gait_scales()
+        return self.reference.pose(self.phase, stride, cadence, global_scale, leg_scale)
+
+    def reward_terms(self) -> dict[str, torch.Tensor]:
+        """Each reward term in (0, 1], [A]: head stability, average velocity, step placement, metabolic cost."""
+        cfg = self.config
+        body_q, body_qd = self.sim.torch("body_q"), self.sim.torch("body_qd")
+        head_velocity = body_qd[:, self._head, :3]
+        acceleration = (head_velocity - self._head_velocity) / self.control_dt
+        up = _quat_rotate(body_q[:, self._head, 3:7], torch.tensor([0.0, 1.0, 0.0], device=self.device).expand(self.num_envs, 3))
+        tilt = torch.acos(torch.clamp(up[:, 1], -1.0, 1.0))
+        r_head = torch.exp(-cfg.head_acceleration_weight * acceleration.pow(2).sum(1)
+                           - cfg.head_orientation_weight * tilt.pow(2))
+        r_velocity = torch.exp(-cfg.velocity_weight * (self.average_velocity - self.target_speed()).pow(2))
+        # Feet relative to the pelvis, in the pelvis heading frame, against the reference pose at this phase.
+        reference_q, _ = self._reference_pose()
+        wp.to_torch(self._reference_state.joint_q).view(self.num_envs, -1).copy_(reference_q)
+        newton.eval_fk(self.msm.model, self._reference_state.joint_q, self.msm.model.joint_qd, self._reference_state)
+        reference_body_q = wp.to_torch(self._reference_state.body_q).view(self.num_envs, self.msm.body_count, 7)
+        r_step = torch.exp(-cfg.step_weight * (self._feet_relative(body_q) - self._feet_relative(reference_body_q))
+                           .pow(2).sum((1, 2)))
+        activation = self.sim.torch("activation")
+        r_metabolic = torch.exp(-cfg.metabolic_weight * activation.abs().mean(1).pow(2))
+        return {"head": r_head, "velocity": r_velocity, "step": r_step, "metabolic": r_metabolic}
+
+    def _feet_relative(self, body_q):
+        cos, sin = self._heading(body_q)
+        feet = body_q[:, self._feet, :3] - body_q[:, :1, :3]
+        return self._to_heading_frame(feet, cos, sin)
+
+    def fallen(self) -> torch.Tensor:
+        """Agents that fell or diverged, [A] bool."""
+        cfg = self.config
+        body_q = self.sim.torch("body_q")
+        stand = wp.to_torch(self.msm.model.joint_q).view(self.num_envs, -1)[:, 1]  # standing pelvis height
+        head_stand = stand + (self.spec.body_xform[self._head, 1] - self.spec.body_xform[0, 1]) * self._gait_scales()[2]
+        low = (body_q[:, 0, 1] < cfg.pelvis_fall_ratio * stand) | (body_q[:, self._head, 1] < cfg.head_fall_ratio * head_stand)
+        return low | (self.sim.torch("diverged") != 0) | ~torch.isfinite(body_q).all(dim=(1, 2))
+
+    # --- VecEnv ------------------------------------------------------------------------------------------------
+    def reset(self) -> torch.Tensor:
+        """Restarts every agent at a random phase of its reference cycle; returns the observations."""
+        self._restart(torch.ones(self.num_envs, dtype=torch.bool, device=self.device))
+        return self._observation()
+
+    def _restart(self, mask: torch.Tensor) -> None:
+        new_phase = torch.rand(self.num_envs, generator=self.generator, device=self.device)
+        self.phase = torch.where(mask, new_phase, self.phase)
+        q, qd = self._reference_pose()
+        self.sim.reset(mask, joint_q=q, joint_qd=qd)
+        self.sim.eval_jacobians()
+        zero = torch.zeros((), device=self.device)
+        self.episode_step = torch.where(mask, zero.long(), self.episode_step)
+        self.episode_return = torch.where(mask, zero, self.episode_return)
+        self.average_velocity = torch.where(mask, self.target_speed(), self.average_velocity)
+        self._head_velocity = torch.where(mask[:, None], self.sim.torch("body_qd")[:, self._head, :3], self._head_velocity)
+
+    def _substeps(self) -> None:
+        for _ in range(self.config.substeps):
+            self.sim.step(controller=self.controller)
+
+    def _advance(self) -> None:
+        if not self.sim.device.is_cuda:
+            self._substeps()
+            return
+        if self._graph is None:
+            self._substeps()  # loads every module before the capture
+            with wp.ScopedCapture(device=self.sim.device) as capture:
+                self._substeps()
+            self._graph = capture.graph
+        else:
+            wp.capture_launch(self._graph)
+
+    def step(self, actions: torch.Tensor):
+        """One control step for all agents; returns (obs, rewards [A], dones [A], extras)."""
+        cfg = self.config
+        actions = torch.clamp(actions, -10.0, 10.0)
+        reference_q, _ = self._reference_pose()
+        target = reference_q[:, 7:] + cfg.residual_scale * actions[:, :-1]
+        wp.to_torch(self.controller.target_q).copy_(target)
+        self._head_velocity = self.sim.torch("body_qd")[:, self._head, :3].clone()
+        self._advance()
+        _, cadence, _, _ = self._gait_scales()
+        self.phase = self.phase + self.control_dt / self.reference.cycle_duration(cadence) + cfg.phase_speed_scale * actions[:, -1]
+        forward = self.sim.torch("body_qd")[:, 0, 2]
+        blend = self.control_dt / cfg.velocity_window
+        self.average_velocity = (1.0 - blend) * self.average_velocity + blend * forward
+        terms = self.reward_terms()
+        reward = terms["head"] * terms["velocity"] * terms["step"] * terms["metabolic"]
+        self.episode_step += 1
+        self.episode_return += reward
+        fallen = self.fallen()
+        time_out = (self.episode_step >= cfg.horizon) & ~fallen
+        done = fallen | time_out
+        extras = {"time_outs": time_out, "reward_terms": terms,
+                  "episode": {"return": self.episode_return.clone(), "length": self.episode_step.clone(), "done": done}}
+        reward = torch.where(fallen, torch.zeros_like(reward), reward)
+        self._ended_since_round |= done
+        self._restart(done)
+        self._control_steps += 1
+        if self._control_steps % cfg.recondition_interval == 0:
+            self._recondition_ended()
+        return self._observation(), reward, done, extras
+
+    def _recondition_ended(self) -> None:
+        """Gives the agents that ended since the last round new conditions, and restarts them."""
+        ids = torch.nonzero(self._ended_since_round).flatten()
+        self._ended_since_round.zero_()
+        if ids.numel() == 0:
+            return
+        conditions = self.sampler.sample(ids.numel(), self.generator, level=self.curriculum_level)
+        self.sim.set_conditions(conditions.to(self.device), ids)
+        mask = torch.zeros(self.num_envs, dtype=torch.bool, device=self.device)
+        mask[ids] = True
+        self._restart(mask)
+
+
+def _quat_rotate(q: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """Rotates v [..., 3] by unit quaternions q [..., 4] (x, y, z, w)."""
+    xyz, w = q[..., :3], q[..., 3:4]
+    t = 2.0 * torch.cross(xyz, v, dim=-1)
+    return v + w * t + torch.cross(xyz, t, dim=-1)
+
+
+def _quat_to_matrix(q: torch.Tensor) -> torch.Tensor:
+    """Rotation matrices [..., 3, 3] of unit quaternions (x, y, z, w)."""
+    x, y, z, w = q.unbind(-1)
+    return torch.stack([
+        1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
+        2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
+        2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y),
+    ], dim=-1).view(*q.shape[:-1], 3, 3)

@@ -1,0 +1,123 @@
+"""The walking environment: shapes, reward terms, falls, resets that re-condition only the reset agents."""
+
+import math
+
+import newton
+import pytest
+import torch
+import warp as wp
+
+from gaitwarp.learn.muscle_net import MuscleCoordinationNetwork
+from gaitwarp.learn.ppo import Trainer, TrainerConfig
+from gaitwarp.learn.samplers import ConditionSampler
+from gaitwarp.sim.conditions import FIELDS, ConditionLayout
+from gaitwarp.sim.gait_env import GaitEnv, GaitEnvConfig
+from gaitwarp.sim.muscle_control import network_input_size
+from gaitwarp.sim.reference_motion import ReferenceMotion
+
+
+@pytest.fixture(scope="module")
+def reference(spec):
+    return ReferenceMotion.from_bvh(spec)
+
+
+def _env(spec, reference, n=3, **config):
+    layout = ConditionLayout.from_spec(spec)
+    torch.manual_seed(0)
+    net = MuscleCoordinationNetwork(network_input_size_for(spec), spec.muscle_count, hidden=(32, 32))
+    return GaitEnv(spec, n, reference, net, ConditionSampler(layout), device="cpu",
+                   config=GaitEnvConfig(**config), seed=1)
+
+
+def network_input_size_for(spec):
+    from gaitwarp.sim.muscle_layout import compute_anchors, compute_moment_arm_layout
+
+    return len(compute_moment_arm_layout(spec, compute_anchors(spec)).entry_dof) + spec.dof_count - 6
+
+
+def test_shapes_and_finiteness(spec, reference):
+    env = _env(spec, reference)
+    assert network_input_size(env.sim) == network_input_size_for(spec)
+    obs = env.reset()
+    assert obs.shape == (3, env.num_obs) and env.num_actions == spec.dof_count - 6 + 1
+    # 23 bodies x (position 3, 6D rotation 6, velocity 3, angular velocity 3) + phase 2 + J^T P 50 + C 279
+    assert env.num_obs == 23 * 15 + 2 + 50 + (2 + 9 + 2 + 132 + 134)
+    obs, reward, done, extras = env.step(torch.randn(3, env.num_actions))
+    assert torch.isfinite(obs).all() and torch.isfinite(reward).all()
+    assert reward.shape == (3,) and done.dtype == torch.bool and extras["time_outs"].shape == (3,)
+    for name, term in extras["reward_terms"].items():
+        assert torch.all((term > 0) & (term <= 1)), name
+    assert torch.all(obs[:, -279:].abs() <= 1.0 + 1e-5)  # conditions normalised to [-1, 1]
+
+
+def test_reward_is_maximal_on_the_reference_motion(spec, reference):
+    env = _env(spec, reference)
+    env.reset()
+    q, qd = env._reference_pose()
+    env.sim.reset(None, joint_q=q, joint_qd=qd)
+    env.average_velocity = env.target_speed()
+    terms = env.reward_terms()
+    torch.testing.assert_close(terms["step"], torch.ones(3), atol=1e-5, rtol=0)
+    torch.testing.assert_close(terms["velocity"], torch.ones(3), atol=1e-6, rtol=0)
+    # Moving the feet away from the reference lowers the step term; a wrong speed lowers the velocity term.
+    q2 = q.clone()
+    q2[:, 7] += 0.3  # FemurR's first angle is the first rotational coordinate
+    env.sim.reset(None, joint_q=q2, joint_qd=qd)
+    env.average_velocity = env.target_speed() + 0.5
+    lower = env.reward_terms()
+    assert torch.all(lower["step"] < 0.99) and torch.all(lower["velocity"] < 0.2)
+
+
+def test_fall_terminates_and_restarts(spec, reference):
+    env = _env(spec, reference)
+    env.reset()
+    q = env.sim.torch("joint_q")
+    # Agent 1 lies face down: root turned 90 deg about x, pelvis 0.15 m above the ground.
+    q[1, 1] = 0.15
+    q[1, 3:7] = torch.tensor([math.sin(math.pi / 4), 0.0, 0.0, math.cos(math.pi / 4)])
+    newton.eval_fk(env.sim.model, env.sim.state.joint_q, env.sim.state.joint_qd, env.sim.state)
+    assert env.fallen().tolist() == [False, True, False]
+    obs, reward, done, extras = env.step(torch.zeros(3, env.num_actions))
+    assert bool(done[1]) and not bool(extras["time_outs"][1]) and float(reward[1]) == 0.0
+    assert int(env.episode_step[1]) == 0 and int(env.episode_step[0]) == 1
+    assert float(env.sim.torch("body_q")[1, 0, 1]) > 0.8  # restarted standing on the reference cycle
+    assert torch.isfinite(obs).all()
+
+
+def test_time_out_after_the_horizon(spec, reference):
+    env = _env(spec, reference, horizon=2)
+    env.reset()
+    env.step(torch.zeros(3, env.num_actions))
+    _, _, done, extras = env.step(torch.zeros(3, env.num_actions))
+    assert torch.all(extras["time_outs"][~env.fallen()] | done)
+    assert torch.all(done)
+
+
+def test_reconditioning_round_touches_only_ended_agents(spec, reference):
+    env = _env(spec, reference)
+    env.reset()
+    before = {f: getattr(env.msm.conditions, f).clone() for f in FIELDS}
+    mass_before = env.msm.model.body_mass.numpy().copy()
+    env._ended_since_round[1] = True
+    env._recondition_ended()
+    for f in FIELDS:
+        after = getattr(env.msm.conditions, f)
+        torch.testing.assert_close(after[[0, 2]], before[f][[0, 2]], rtol=0, atol=0)
+    assert not torch.equal(env.msm.conditions.skeleton[1], before["skeleton"][1])
+    B = env.msm.body_count
+    mass = env.msm.model.body_mass.numpy()
+    assert (mass[:B] == mass_before[:B]).all() and (mass[2 * B:] == mass_before[2 * B:]).all()
+    assert not (mass[B:2 * B] == mass_before[B:2 * B]).all()
+    assert not bool(env._ended_since_round.any())
+
+
+def test_ppo_runs_end_to_end_on_the_gait_env(spec, reference, tmp_path):
+    env = _env(spec, reference, n=2)
+    cfg = TrainerConfig.from_dict({"steps_per_env": 4, "policy": {"actor_hidden": [32], "critic_hidden": [32]},
+                                   "algorithm": {"num_minibatches": 2, "num_epochs": 1}})
+    trainer = Trainer(env, cfg, seed=0)
+    logs = trainer.learn(2, log_path=str(tmp_path / "log.csv"), checkpoint_path=str(tmp_path / "ckpt.pt"),
+                         progress=False)
+    assert len(logs) == 2 and math.isfinite(logs[-1]["loss/value"])
+    assert (tmp_path / "ckpt.pt").exists() and (tmp_path / "log.csv").read_text().count("\n") == 3
+    assert wp.get_device(env.sim.device).is_cpu

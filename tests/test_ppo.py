@@ -1,0 +1,461 @@
+"""PPO pieces against hand-computed targets, an end-to-end toy task, and bit-exact checkpoint resume (CPU)."""
+
+import csv
+import math
+import random
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from gaitwarp.learn.checkpoint import CheckpointError, latest_checkpoint, load_checkpoint, save_checkpoint
+from gaitwarp.learn.ppo import (
+    PPO,
+    ActorCritic,
+    ActorCriticConfig,
+    EmpiricalNormalization,
+    PPOConfig,
+    RolloutStorage,
+    Trainer,
+    TrainerConfig,
+    VecEnv,
+    gaussian_entropy,
+    gaussian_kl,
+    gaussian_log_prob,
+)
+
+_TOLERANCE = 1e-6
+
+
+class PointEnv(VecEnv):
+    """1-D points that must reach a target: obs (x, target), action = velocity, reward -|x - target|.
+
+    x and target start uniform in [-1, 1]; x += 0.2 * clip(a, -1, 1). An episode terminates when |x| > 1.5
+    and times out after ``episode_length`` steps. All randomness comes from a torch Generator, saved in
+    :meth:`state_dict` with the positions and step counters so a restored env continues identically.
+    Standing still earns -E|U - V| = -2/3 per step (U, V ~ U(-1, 1)).
+    """
+
+    def __init__(self, num_envs=64, *, episode_length=20, seed=0):
+        self.num_envs, self.num_obs, self.num_actions, self.device = num_envs, 2, 1, torch.device("cpu")
+        self.episode_length = episode_length
+        self.generator = torch.Generator().manual_seed(seed)
+        self.x = torch.zeros(num_envs)
+        self.target = torch.zeros(num_envs)
+        self.t = torch.zeros(num_envs, dtype=torch.long)
+
+    def _uniform(self):
+        return torch.rand(self.num_envs, generator=self.generator) * 2.0 - 1.0
+
+    def _obs(self):
+        return torch.stack([self.x, self.target], -1)
+
+    def reset(self):
+        self.x, self.target = self._uniform(), self._uniform()
+        self.t.zero_()
+        return self._obs()
+
+    def step(self, actions):
+        self.x = self.x + 0.2 * actions[:, 0].clamp(-1.0, 1.0)
+        self.t += 1
+        distance = (self.x - self.target).abs()
+        terminated = self.x.abs() > 1.5
+        time_outs = (self.t >= self.episode_length) & ~terminated
+        dones = terminated | time_outs
+        new_x, new_target = self._uniform(), self._uniform()
+        self.x = torch.where(dones, new_x, self.x)
+        self.target = torch.where(dones, new_target, self.target)
+        self.t = torch.where(dones, 0, self.t)
+        return self._obs(), -distance, dones, {"time_outs": time_outs, "episode": {"distance": distance}}
+
+    def state_dict(self):
+        return {"generator": self.generator.get_state(), "x": self.x.clone(), "target": self.target.clone(),
+                "t": self.t.clone()}
+
+    def load_state_dict(self, state):
+        self.generator.set_state(state["generator"])
+        self.x, self.target, self.t = state["x"].clone(), state["target"].clone(), state["t"].clone()
+
+
+# Small nets and a high learning rate: the toy task learns in ~1 s of CPU.
+TOY_CONFIG = {
+    "steps_per_env": 16,
+    "policy": {"actor_hidden": [32, 32], "critic_hidden": [32, 32], "init_log_std": -0.5},
+    "algorithm": {"learning_rate": 1e-3, "num_epochs": 4, "num_minibatches": 4, "lam": 0.95},
+}
+
+
+@pytest.fixture(autouse=True)
+def _few_threads():
+    """Fix the intra-op thread count so timings and float reductions do not depend on the host."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    yield
+    torch.set_num_threads(threads)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# GAE
+# ----------------------------------------------------------------------------------------------------------
+
+
+def test_gae_hand_worked_with_termination_and_time_out():
+    # 3 steps, 2 envs, gamma = lambda = 0.5 (gamma * lambda = 0.25).
+    #   env 0: terminates after step 1.  env 1: times out after step 0.
+    #   rewards  r[t]  = [[1, 1], [2, 0], [0, 1]]
+    #   values   V[t]  = [[1, 2], [2, 4], [4, 2]],   V(s_3) = last_values = [2, 4]
+    rewards = torch.tensor([[1.0, 1.0], [2.0, 0.0], [0.0, 1.0]])
+    values = torch.tensor([[1.0, 2.0], [2.0, 4.0], [4.0, 2.0]])
+    dones = torch.tensor([[False, True], [True, False], [False, False]])
+    time_outs = torch.tensor([[False, True], [False, False], [False, False]])
+    last_values = torch.tensor([2.0, 4.0])
+    st = RolloutStorage(3, 2, 1, 1, "cpu")
+    for t in range(3):
+        st.add(observations=torch.zeros(2, 1), actions=torch.zeros(2, 1), rewards=rewards[t], dones=dones[t],
+               time_outs=time_outs[t], values=values[t], log_probs=torch.zeros(2), means=torch.zeros(2, 1),
+               stds=torch.ones(2, 1))
+    st.compute_returns(last_values, gamma=0.5, lam=0.5)
+    # env 0:
+    #   t=2: delta = 0 + 0.5 * V(s_3)=2 - 4 = -3;          A = -3
+    #   t=1: done (terminated): delta = 2 + 0 - 2 = 0;     A = 0        (recursion cut)
+    #   t=0: delta = 1 + 0.5 * 2 - 1 = 1;                  A = 1 + 0.25 * 0 = 1
+    #   returns = A + V = [2, 2, 1]
+    # env 1:
+    #   t=2: delta = 1 + 0.5 * 4 - 2 = 1;                  A = 1
+    #   t=1: delta = 0 + 0.5 * 2 - 4 = -3;                 A = -3 + 0.25 * 1 = -2.75
+    #   t=0: time-out: r = 1 + 0.5 * V(s_0)=2 = 2; done: delta = 2 - 2 = 0;  A = 0
+    #   returns = [2, 1.25, 3]
+    expected_adv = torch.tensor([[1.0, 0.0], [0.0, -2.75], [-3.0, 1.0]])
+    expected_ret = torch.tensor([[2.0, 2.0], [2.0, 1.25], [1.0, 3.0]])
+    torch.testing.assert_close(st.advantages, expected_adv, atol=_TOLERANCE, rtol=0)
+    torch.testing.assert_close(st.returns, expected_ret, atol=_TOLERANCE, rtol=0)
+    # The bootstrap is not written into the stored rewards: a second call gives the same numbers
+    st.compute_returns(last_values, gamma=0.5, lam=0.5)
+    torch.testing.assert_close(st.advantages, expected_adv, atol=_TOLERANCE, rtol=0)
+    torch.testing.assert_close(st.rewards, rewards)
+
+
+def test_minibatches_cover_every_sample_once_per_epoch():
+    st = RolloutStorage(4, 3, 1, 1, "cpu")
+    for t in range(4):
+        ids = torch.arange(3, dtype=torch.float32) + 3 * t  # sample id in the observation
+        st.add(observations=ids[:, None], actions=torch.zeros(3, 1), rewards=torch.zeros(3),
+               dones=torch.zeros(3, dtype=torch.bool), time_outs=torch.zeros(3, dtype=torch.bool),
+               values=ids, log_probs=torch.zeros(3), means=torch.zeros(3, 1), stds=torch.ones(3, 1))
+    batches = list(st.minibatches(num_minibatches=3, num_epochs=2))
+    assert len(batches) == 6 and all(b.observations.shape == (4, 1) for b in batches)
+    for epoch in range(2):
+        seen = torch.cat([b.observations[:, 0] for b in batches[3 * epoch : 3 * epoch + 3]])
+        assert sorted(seen.tolist()) == list(range(12))
+    # Fields stay aligned through the shuffle
+    for b in batches:
+        torch.testing.assert_close(b.observations[:, 0], b.values)
+    with pytest.raises(ValueError, match="num_minibatches"):
+        next(st.minibatches(num_minibatches=13, num_epochs=1))
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Losses and the Gaussian
+# ----------------------------------------------------------------------------------------------------------
+
+
+def test_clipped_surrogate_hand_computed():
+    # clip = 0.2: ratios are clamped to [0.8, 1.2]; loss per sample = max(-A r, -A clip(r)).
+    #   r=0.5, A= 1: max(-0.5, -0.8) = -0.5   (ratio fell: the unclipped, worse objective is kept)
+    #   r=1.0, A=-1: max( 1.0,  1.0) =  1.0
+    #   r=1.5, A= 2: max(-3.0, -2.4) = -2.4   (gain capped at 1.2 A)
+    #   r=1.1, A=-2: max( 2.2,  2.2) =  2.2   (inside the clip range)
+    #   r=0.7, A=-1: max( 0.7,  0.8) =  0.8   (lowering a bad action's probability capped at 0.8)
+    #   mean = (-0.5 + 1.0 - 2.4 + 2.2 + 0.8) / 5 = 0.22
+    ratio = torch.tensor([0.5, 1.0, 1.5, 1.1, 0.7])
+    advantages = torch.tensor([1.0, -1.0, 2.0, -2.0, -1.0])
+    old_log_probs = torch.tensor([-1.0, 0.3, -2.0, 0.0, 5.0])
+    loss = PPO.surrogate_loss(old_log_probs + ratio.log(), old_log_probs, advantages, clip=0.2)
+    assert loss.item() == pytest.approx(0.22, abs=_TOLERANCE)
+
+
+def test_clipped_value_loss_hand_computed():
+    # clip = 0.2: V_clipped = V_old + clip(V - V_old, -0.2, 0.2); loss = max((V - R)^2, (V_clipped - R)^2)
+    #   V=1.5, V_old=1, R=2: V_clipped=1.2: max(0.25, 0.64) = 0.64
+    #   V=0.9, V_old=1, R=0: V_clipped=0.9: max(0.81, 0.81) = 0.81
+    #   V=0.0, V_old=1, R=0: V_clipped=0.8: max(0.00, 0.64) = 0.64
+    #   mean = (0.64 + 0.81 + 0.64) / 3 = 0.69666...;  unclipped: (0.25 + 0.81 + 0) / 3 = 0.35333...
+    values, old, returns = torch.tensor([1.5, 0.9, 0.0]), torch.ones(3), torch.tensor([2.0, 0.0, 0.0])
+    assert PPO.value_loss(values, old, returns, 0.2).item() == pytest.approx(2.09 / 3, abs=_TOLERANCE)
+    assert PPO.value_loss(values, old, returns, None).item() == pytest.approx(1.06 / 3, abs=_TOLERANCE)
+
+
+def test_gaussian_matches_torch_distributions_and_closed_form():
+    gen = torch.Generator().manual_seed(0)
+    mean = torch.randn(5, 3, generator=gen, dtype=torch.float64)
+    std = torch.rand(5, 3, generator=gen, dtype=torch.float64) + 0.1
+    actions = torch.randn(5, 3, generator=gen, dtype=torch.float64)
+    dist = torch.distributions.Normal(mean, std)
+    torch.testing.assert_close(gaussian_log_prob(mean, std, actions), dist.log_prob(actions).sum(-1))
+    # H = sum_i (1/2) log(2 pi e sigma_i^2)
+    torch.testing.assert_close(gaussian_entropy(std), (0.5 * torch.log(2 * math.pi * math.e * std**2)).sum(-1))
+    torch.testing.assert_close(gaussian_entropy(std), dist.entropy().sum(-1))
+    mean2, std2 = mean + 0.3, std * 1.5
+    kl = torch.distributions.kl_divergence(dist, torch.distributions.Normal(mean2, std2)).sum(-1)
+    torch.testing.assert_close(gaussian_kl(mean, std, mean2, std2), kl)
+    # 1-D closed form at a point: a = mu + sigma -> log p = -1/2 - log sigma - log(2 pi) / 2
+    lp = gaussian_log_prob(torch.tensor([[0.0]]), torch.tensor([[2.0]]), torch.tensor([[2.0]]))
+    assert lp.item() == pytest.approx(-0.5 - math.log(2.0) - 0.5 * math.log(2 * math.pi), abs=_TOLERANCE)
+
+
+def test_actor_critic_act_evaluate_inference():
+    torch.manual_seed(0)
+    cfg = ActorCriticConfig(actor_hidden=(8, 8), critic_hidden=(8,), init_log_std=-1.0)
+    ac = ActorCritic(4, 3, cfg)
+    assert [m.out_features for m in ac.actor if isinstance(m, nn.Linear)] == [8, 8, 3]
+    assert [m.out_features for m in ac.critic if isinstance(m, nn.Linear)] == [8, 1]
+    torch.testing.assert_close(ac.std, torch.full((3,), math.exp(-1.0)))
+    assert ac.actor[-1].bias.abs().max() == 0 and ac.actor[-1].weight.abs().max() < 0.01  # 0.01 x default init
+    obs = torch.randn(6, 4)
+    actions, log_prob, value, mean = ac.act(obs)
+    assert actions.shape == (6, 3) and log_prob.shape == (6,) and value.shape == (6,) and mean.shape == (6, 3)
+    lp, ent, v = ac.evaluate(obs, actions)
+    torch.testing.assert_close(lp, log_prob)
+    torch.testing.assert_close(v, value)
+    torch.testing.assert_close(ent, gaussian_entropy(ac.std.expand(6, 3)))
+    torch.testing.assert_close(ac.act_inference(obs), mean)
+    torch.testing.assert_close(ac.inference_module()(obs), mean)
+    with pytest.raises(ValueError, match="activation"):
+        ActorCritic(4, 3, ActorCriticConfig(activation="swish"))
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Observation normalizer
+# ----------------------------------------------------------------------------------------------------------
+
+
+def test_normalizer_matches_numpy_over_all_data_seen():
+    rng = np.random.default_rng(0)
+    batches = [rng.normal(loc=[3.0, -1.0], scale=[2.0, 0.1], size=(n, 2)) for n in (1, 7, 50, 13)]
+    norm = EmpiricalNormalization(2)
+    for b in batches:
+        norm.update(torch.tensor(b, dtype=torch.float32))
+    data = np.concatenate(batches)
+    np.testing.assert_allclose(norm.mean.numpy(), data.mean(0), atol=1e-5)
+    np.testing.assert_allclose(norm.var.numpy(), data.var(0), rtol=1e-5)  # population variance, ddof=0
+    assert norm.count.item() == len(data)
+    x = torch.tensor(data[:3], dtype=torch.float32)
+    torch.testing.assert_close(norm(x), (x - norm.mean) / (norm.var.sqrt() + 1e-2))
+
+
+def test_normalizer_only_changes_on_update_and_is_saved():
+    ac = ActorCritic(2, 1, ActorCriticConfig(actor_hidden=(4,), critic_hidden=(4,)))
+    ac.update_normalization(torch.tensor([[1.0, 2.0], [3.0, 6.0]]))
+    before = {k: v.clone() for k, v in ac.state_dict().items() if k.startswith("obs_normalizer")}
+    assert set(before) == {"obs_normalizer.mean", "obs_normalizer.var", "obs_normalizer.count"}
+    torch.testing.assert_close(before["obs_normalizer.mean"], torch.tensor([2.0, 4.0]))
+    torch.testing.assert_close(before["obs_normalizer.var"], torch.tensor([1.0, 4.0]))
+    obs = torch.randn(5, 2) * 10
+    ac.act(obs), ac.evaluate(obs, torch.zeros(5, 1)), ac.act_inference(obs), ac.value(obs)
+    for k, v in before.items():
+        torch.testing.assert_close(ac.state_dict()[k], v)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# PPO update
+# ----------------------------------------------------------------------------------------------------------
+
+
+def test_update_sees_rollout_normalization_and_adaptive_lr():
+    cfg = TrainerConfig.from_dict({**TOY_CONFIG, "algorithm": {"learning_rate": 1e-3, "num_epochs": 5,
+                                                              "desired_kl": 1e-12, "learning_rate_min": 1e-6}})
+    tr = Trainer(PointEnv(), cfg, seed=0)
+    tr.collect()
+    tr.update()  # first iteration: the normalizer goes from identity to the rollout statistics
+    tr.collect()
+    # The update re-evaluates the rollout with the same normalizer the rollout used: ratio 1 at the start
+    st = tr.storage
+    lp, _, v = tr.actor_critic.evaluate(st.observations, st.actions)
+    torch.testing.assert_close(lp, st.log_probs, atol=1e-5, rtol=0)
+    torch.testing.assert_close(v, st.values, atol=1e-5, rtol=0)
+    # Adaptive schedule, KL always above 2 x desired_kl: lr / 1.5 per minibatch down to the floor
+    # (1e-3 -> 1e-6 takes 17 of the 20 minibatches)
+    losses = tr.ppo.update(st)
+    assert losses["learning_rate"] == tr.ppo.learning_rate == 1e-6
+    assert tr.ppo.optimizer.param_groups[0]["lr"] == 1e-6
+    # KL always below desired_kl / 2: lr x 1.5 up to the ceiling (1e-3 -> 1e-2 takes 6 minibatches)
+    tr.ppo.cfg.desired_kl, tr.ppo.cfg.learning_rate_max, tr.ppo.learning_rate = 1e3, 1e-2, 1e-3
+    assert tr.ppo.update(st)["learning_rate"] == 1e-2
+    st.clear()
+    with pytest.raises(RuntimeError, match="compute_returns"):
+        tr.ppo.update(st)
+    with pytest.raises(ValueError, match="advantage_normalization"):
+        PPO(tr.actor_critic, PPOConfig(advantage_normalization="per_env"))
+
+
+def test_ppo_improves_point_env():
+    # Standing still earns -2/3 per step; the initial policy (mean ~0, std 0.6) about that. After 40
+    # iterations (40 x 64 x 16 = 41k steps, ~1.5 s) seeds 0-2 reach about -0.15 (DESIGN: gaitnet PPO
+    # settings, but small nets and lr 1e-3 for the toy). Require better than -0.3, and a gain of 0.3.
+    tr = Trainer(PointEnv(seed=1), TOY_CONFIG, seed=1)
+    logs = tr.learn(40, progress=False)
+    first = logs[0]["mean_reward"]
+    last = np.mean([log["mean_reward"] for log in logs[-5:]])
+    assert first < -0.55, first
+    assert last > -0.3 and last - first > 0.3, (first, last)
+    assert logs[-1]["iteration"] == 40 and logs[-1]["env_steps"] == 40 * 64 * 16
+    assert logs[-1]["episode_length"] <= 20 and logs[-1]["episodes"] > 0
+    assert "episode/distance" in logs[-1]
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Checkpoints, logging, config
+# ----------------------------------------------------------------------------------------------------------
+
+
+class MuscleNetStub:
+    """Stands in for the gait trainer's muscle network: trained in a callback with numbers from every global RNG."""
+
+    def __init__(self):
+        self.net = nn.Linear(2, 2)
+        self.opt = torch.optim.Adam(self.net.parameters(), lr=1e-2)
+
+    def __call__(self, trainer, log):
+        x = torch.randn(8, 2)
+        loss = (self.net(x) - x * (np.random.rand() + random.random())).square().mean()
+        self.opt.zero_grad()
+        loss.backward()
+        self.opt.step()
+        log["muscle_loss"] = loss.item()
+
+
+def _make_trainer(seed):
+    env = PointEnv(seed=seed)
+    stub = MuscleNetStub()
+    trainer = Trainer(env, TOY_CONFIG, seed=seed, callbacks=[stub],
+                      extra_state={"env": env, "muscle_net": stub.net, "muscle_opt": stub.opt})
+    return trainer, stub
+
+
+def test_resume_gives_identical_next_actions_and_updates(tmp_path):
+    path = tmp_path / "ckpt.pt"
+    a, stub_a = _make_trainer(seed=0)
+    a.learn(2, progress=False, checkpoint_path=path)
+    assert path.is_file()
+    log_a = a.learn(1, progress=False)[0]
+    actions_a = a.storage.actions.clone()
+
+    b, stub_b = _make_trainer(seed=123)  # different seed and initialization: everything must come from the file
+    b.load(path)
+    assert b.iteration == 2 and b.env_steps == 2 * 64 * 16
+    log_b = b.learn(1, progress=False)[0]
+    assert torch.equal(actions_a, b.storage.actions)
+    assert torch.equal(a.storage.observations, b.storage.observations)
+    for (k, va), (_, vb) in zip(a.actor_critic.state_dict().items(), b.actor_critic.state_dict().items()):
+        assert torch.equal(va, vb), k
+    for pa, pb in zip(stub_a.net.parameters(), stub_b.net.parameters()):
+        assert torch.equal(pa, pb)
+    timing = {"time_s", "fps", "collect_s", "update_s"}
+    assert {k: v for k, v in log_a.items() if k not in timing} == {k: v for k, v in log_b.items() if k not in timing}
+    # Extra-state names must match unless strict=False
+    c = Trainer(PointEnv(), TOY_CONFIG)
+    with pytest.raises(ValueError, match="extra state"):
+        c.load(path)
+    c.load(path, strict=False, reset_env=True)
+    assert c.iteration == 2
+
+
+def test_corrupt_or_missing_checkpoint_names_the_file(tmp_path):
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a checkpoint")
+    with pytest.raises(CheckpointError, match="bad.pt"):
+        load_checkpoint(bad)
+    good = save_checkpoint(tmp_path / "good.pt", {"w": torch.arange(1000.0)})
+    truncated = tmp_path / "truncated.pt"
+    truncated.write_bytes(good.read_bytes()[: good.stat().st_size // 2])
+    with pytest.raises(CheckpointError, match="truncated.pt"):
+        load_checkpoint(truncated)
+    with pytest.raises(CheckpointError, match="missing.pt"):
+        load_checkpoint(tmp_path / "missing.pt")
+    trainer = Trainer(PointEnv(), TOY_CONFIG)
+    with pytest.raises(CheckpointError, match="bad.pt"):
+        trainer.load(bad)
+
+
+def test_atomic_writer_leaves_no_temp_file(tmp_path):
+    path = save_checkpoint(tmp_path / "sub" / "c.pt", {"a": torch.ones(3), "n": 5})
+    assert sorted(p.name for p in path.parent.iterdir()) == ["c.pt"]
+    assert load_checkpoint(path)["n"] == 5
+    # A payload that cannot be pickled: the error propagates, the old file survives, no temp file is left
+    with pytest.raises(Exception):
+        save_checkpoint(path, {"a": torch.zeros(3), "f": lambda: 0})
+    assert sorted(p.name for p in path.parent.iterdir()) == ["c.pt"]
+    torch.testing.assert_close(load_checkpoint(path)["a"], torch.ones(3))
+
+
+def test_latest_checkpoint_picks_highest_iteration(tmp_path):
+    assert latest_checkpoint(tmp_path / "none") is None
+    for it in (5, 120, 40):
+        save_checkpoint(tmp_path / f"model_{it:06d}.pt", {"it": it})
+    (tmp_path / ".model_000999.pt.abc.tmp").write_bytes(b"")
+    assert latest_checkpoint(tmp_path).name == "model_000120.pt"
+
+
+def test_time_budget_csv_log_and_callbacks(tmp_path):
+    seen = []
+    trainer = Trainer(PointEnv(), TOY_CONFIG, callbacks=[lambda tr, log: seen.append(tr.iteration)])
+    log_path, ckpt = tmp_path / "log.csv", tmp_path / "model_{iteration:04d}.pt"
+    # A zero budget: finish the first iteration, stop, checkpoint
+    logs = trainer.learn(100, time_budget_s=0.0, log_path=log_path, checkpoint_path=ckpt)
+    assert len(logs) == 1 and seen == [1]
+    assert (tmp_path / "model_0001.pt").is_file()
+    # Resuming appends; periodic checkpoints by the global iteration
+    trainer.learn(3, log_path=log_path, checkpoint_path=ckpt, checkpoint_every=2, progress=True)
+    assert sorted(p.name for p in tmp_path.glob("model_*.pt")) == ["model_0001.pt", "model_0002.pt", "model_0004.pt"]
+    with log_path.open(newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert [int(r["iteration"]) for r in rows] == [1, 2, 3, 4]
+    assert [int(r["env_steps"]) for r in rows] == [1024, 2048, 3072, 4096]
+    for key in ("time_s", "fps", "mean_reward", "episode_return", "episode_length", "loss/surrogate", "loss/value",
+                "loss/entropy", "kl", "clip_fraction", "learning_rate", "action_std", "episode/distance"):
+        assert key in rows[0], key
+    assert float(rows[0]["learning_rate"]) == 1e-3
+
+
+def test_csv_logger_widens_header(tmp_path):
+    from gaitwarp.learn.ppo import CsvLogger
+
+    log = CsvLogger(tmp_path / "a.csv")
+    log.write({"iteration": 1, "x": 0.5, "y": float("nan")})
+    log.write({"iteration": 2, "x": 1.5, "z": 3})
+    CsvLogger(tmp_path / "a.csv").write({"iteration": 3, "z": 4})
+    assert (tmp_path / "a.csv").read_text().splitlines() == ["iteration,x,y,z", "1,0.5,,", "2,1.5,,3", "3,,,4"]
+
+
+def test_config_nested_dict_round_trip():
+    cfg = TrainerConfig.from_dict({"steps_per_env": 24, "policy": {"actor_hidden": [64, 64]},
+                                   "algorithm": {"desired_kl": 0.01}})
+    assert cfg.policy.actor_hidden == (64, 64) and cfg.policy.critic_hidden == (512, 512, 512)
+    assert cfg.algorithm.desired_kl == 0.01 and cfg.algorithm.gamma == 0.99 and cfg.algorithm.lam == 0.99
+    assert TrainerConfig.from_dict(cfg.to_dict()) == cfg
+    defaults = PPOConfig()
+    assert (defaults.clip, defaults.learning_rate, defaults.max_grad_norm) == (0.2, 1e-4, 0.5)
+    with pytest.raises(ValueError, match="unknown algorithm option"):
+        TrainerConfig.from_dict({"algorithm": {"gama": 0.9}})
+    with pytest.raises(ValueError, match="unknown trainer option"):
+        TrainerConfig.from_dict({"num_steps": 24})
+
+
+def test_env_shape_errors_and_nan_guard():
+    class BadEnv(PointEnv):
+        def step(self, actions):
+            obs, rew, done, extras = super().step(actions)
+            return obs, rew.unsqueeze(-1), done, extras
+
+    with pytest.raises(ValueError, match="rewards of shape"):
+        Trainer(BadEnv(), TOY_CONFIG).collect()
+
+    class NanEnv(PointEnv):
+        def step(self, actions):
+            obs, rew, done, extras = super().step(actions)
+            obs[3, 1] = float("nan")
+            return obs, rew, done, extras
+
+    with pytest.raises(ValueError, match=r"non-finite observations in envs \[3\] \(columns \[1\]\)"):
+        Trainer(NanEnv(), {**TOY_CONFIG, "check_nan": True}).collect()
