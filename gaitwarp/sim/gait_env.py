@@ -121,6 +121,9 @@ class GaitEnv(VecEnv):
         self._control_steps = 0
         self._reference_state = self.msm.model.state()
         self._graph = None
+        self.muscle_tuple_sink = None
+        """If set, called after every control step with the muscle network's last input rows [A, N + D - 6]
+        (the tuples the network is regressed on)."""
         self.num_obs = self._observation().shape[1]
 
     # --- conditions --------------------------------------------------------------------------------------
@@ -260,6 +263,8 @@ class GaitEnv(VecEnv):
         wp.to_torch(self.controller.target_q).copy_(target)
         self._head_velocity = self.sim.torch("body_qd")[:, self._head, :3].clone()
         self._advance()
+        if self.muscle_tuple_sink is not None:
+            self.muscle_tuple_sink(wp.to_torch(self.controller.network_input))
         _, cadence, _, _ = self._gait_scales()
         self.phase = self.phase + self.control_dt / self.reference.cycle_duration(cadence) + cfg.phase_speed_scale * actions[:, -1]
         forward = self.sim.torch("body_qd")[:, 0, 2]

@@ -1,0 +1,124 @@
+"""Trains the condition-aware walking policy and the muscle-coordination network, in resumable chunks.
+
+    python scripts/train_policy.py --device cuda:0 --envs 4096 --minutes 20 --run runs/gait
+    python scripts/train_policy.py --device cuda:0 --envs 4096 --minutes 20 --run runs/gait   # resumes
+
+PPO updates alternate with regression of the muscle network on the (J^T A, tau_des - J^T P) tuples of
+the same rollouts (Generative GaitNet). Anatomies start healthy and widen to the full condition range
+over ``--curriculum-iterations``. Every chunk ends with an atomic checkpoint ``<run>/checkpoint.pt``
+(everything needed to resume) and a small ``<run>/policy.pt`` (policy + normaliser + muscle network,
+what the demo and the data generation load); metrics go to ``<run>/log.csv``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+import torch
+import warp as wp
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, REPO)
+
+from gaitwarp.learn.checkpoint import save_checkpoint  # noqa: E402
+from gaitwarp.learn.muscle_net import MuscleCoordinationNetwork  # noqa: E402
+from gaitwarp.learn.muscle_training import MuscleNetworkTrainer, MuscleTrainingConfig  # noqa: E402
+from gaitwarp.learn.ppo import Trainer, TrainerConfig  # noqa: E402
+from gaitwarp.learn.samplers import ConditionSampler, SamplingMode  # noqa: E402
+from gaitwarp.sim.conditions import ConditionLayout  # noqa: E402
+from gaitwarp.sim.gait_env import GaitEnv, GaitEnvConfig  # noqa: E402
+from gaitwarp.sim.muscle_control import network_input_size  # noqa: E402
+from gaitwarp.sim.muscle_layout import compute_anchors, compute_moment_arm_layout  # noqa: E402
+from gaitwarp.sim.reference_motion import ReferenceMotion  # noqa: E402
+from gaitwarp.sim.usd_asset import load_usd_asset  # noqa: E402
+
+
+class _Curriculum:
+    """Checkpointable curriculum state: the anatomy level grows linearly with the PPO iterations."""
+
+    def __init__(self, env: GaitEnv, iterations: int):
+        self.env, self.iterations = env, iterations
+
+    def __call__(self, trainer: Trainer, log: dict) -> None:
+        self.env.curriculum_level = min(1.0, trainer.iteration / max(1, self.iterations))
+        log["curriculum_level"] = self.env.curriculum_level
+
+    def state_dict(self) -> dict:
+        return {"level": self.env.curriculum_level}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.env.curriculum_level = float(state["level"])
+
+
+class _MuscleUpdate:
+    """After each PPO update, fit the muscle network on the tuples gathered during the rollout."""
+
+    def __init__(self, muscle_trainer: MuscleNetworkTrainer, generator: torch.Generator):
+        self.muscle_trainer, self.generator = muscle_trainer, generator
+
+    def __call__(self, trainer: Trainer, log: dict) -> None:
+        log.update(self.muscle_trainer.train(self.generator))
+
+
+def export_policy(trainer: Trainer, network: MuscleCoordinationNetwork, env: GaitEnv, path: str) -> None:
+    """Writes the small inference file: policy (with its observation normaliser) and muscle network."""
+    policy = {k: v.detach().cpu() for k, v in trainer.actor_critic.state_dict().items() if not k.startswith("critic")}
+    save_checkpoint(path, {
+        "policy": policy, "policy_config": trainer.cfg.to_dict()["policy"],
+        "muscle_network": {k: v.detach().cpu() for k, v in network.state_dict().items()},
+        "num_obs": env.num_obs, "num_actions": env.num_actions, "iteration": trainer.iteration,
+        "env_config": vars(env.config),
+    })
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--device", default=None, help="Warp device (cuda:0, cpu)")
+    parser.add_argument("--envs", type=int, default=4096, help="agents simulated in parallel")
+    parser.add_argument("--minutes", type=float, default=20.0, help="time budget of this chunk")
+    parser.add_argument("--run", default=os.path.join(REPO, "runs", "gait"), help="folder of checkpoints and logs")
+    parser.add_argument("--steps-per-env", type=int, default=32, help="control steps per rollout and agent")
+    parser.add_argument("--curriculum-iterations", type=int, default=2000, help="iterations from healthy to full range")
+    parser.add_argument("--sampling", choices=[m.value for m in SamplingMode], default="uniform")
+    parser.add_argument("--muscle-buffer", type=int, default=200_000, help="muscle-network tuples kept")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--no-progress", action="store_true")
+    args = parser.parse_args(argv)
+    os.makedirs(args.run, exist_ok=True)
+
+    spec = load_usd_asset()
+    reference = ReferenceMotion.from_bvh(spec)
+    layout = ConditionLayout.from_spec(spec)
+    torch.manual_seed(args.seed)
+    # Sizes are fixed by the model: J^T non-zeros + rotational DoF in, muscles out.
+    arm_layout = compute_moment_arm_layout(spec, compute_anchors(spec))
+    network = MuscleCoordinationNetwork(len(arm_layout.entry_dof) + spec.dof_count - 6, spec.muscle_count)
+    torch_device = wp.device_to_torch(wp.get_device(args.device))
+    network.to(torch_device)
+    sampler = ConditionSampler(layout, SamplingMode(args.sampling), device=torch_device)
+    env = GaitEnv(spec, args.envs, reference, network, sampler, device=args.device, config=GaitEnvConfig(),
+                  seed=args.seed)
+    assert network_input_size(env.sim) == network.layers[0].in_features
+    env.curriculum_level = 0.0
+    muscle_trainer = MuscleNetworkTrainer(network, arm_layout.entry_muscle, arm_layout.entry_dof, spec.dof_count,
+                                          MuscleTrainingConfig(capacity=args.muscle_buffer))
+    env.muscle_tuple_sink = muscle_trainer.add
+    curriculum = _Curriculum(env, args.curriculum_iterations)
+    generator = torch.Generator().manual_seed(args.seed)
+    trainer = Trainer(env, TrainerConfig.from_dict({"steps_per_env": args.steps_per_env}), seed=args.seed,
+                      callbacks=[_MuscleUpdate(muscle_trainer, generator), curriculum],
+                      extra_state={"muscle_trainer": muscle_trainer, "curriculum": curriculum})
+    checkpoint = os.path.join(args.run, "checkpoint.pt")
+    if os.path.exists(checkpoint):
+        trainer.load(checkpoint, reset_env=True)
+        print(f"resumed from {checkpoint} at iteration {trainer.iteration}", flush=True)
+    trainer.learn(10 ** 9, time_budget_s=60.0 * args.minutes, log_path=os.path.join(args.run, "log.csv"),
+                  checkpoint_path=checkpoint, checkpoint_every=25, progress=not args.no_progress)
+    export_policy(trainer, network, env, os.path.join(args.run, "policy.pt"))
+    print(f"iteration {trainer.iteration}, {trainer.env_steps} env steps; wrote {checkpoint} and policy.pt", flush=True)
+
+
+if __name__ == "__main__":
+    main()
