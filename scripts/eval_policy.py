@@ -1,0 +1,196 @@
+"""Evaluates a trained walking policy: falls, speed against the request, joint angles against normative data.
+
+    python scripts/eval_policy.py --policy runs/gait/policy.pt --device cuda:0
+    python scripts/eval_policy.py --policy runs/gait/policy.pt --device cpu --agents 4 --seconds 2   # quick
+
+Rolls out the deterministic policy for
+  healthy   all ratios 1, stride and cadence on a 3 x 3 grid over [0.75, 1.25] (``--agents`` per cell)
+  full      anatomies sampled uniformly over the full condition range, stride and cadence too
+for ``--seconds`` of simulated time each, and writes ``reports/policy_eval.json`` (fall rates, relative
+speed error, fraction of the healthy gait cycle inside the normative band of Schwartz et al. 2008 for the
+sagittal hip, knee and ankle angles) and ``reports/policy_joint_angles.png``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import sys
+
+import numpy as np
+import torch
+import warp as wp
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, REPO)
+
+from gaitwarp.learn.checkpoint import load_checkpoint  # noqa: E402
+from gaitwarp.learn.muscle_net import MuscleCoordinationNetwork  # noqa: E402
+from gaitwarp.learn.ppo import ActorCritic, ActorCriticConfig  # noqa: E402
+from gaitwarp.learn.samplers import ConditionSampler  # noqa: E402
+from gaitwarp.sim.conditions import ConditionLayout, Conditions  # noqa: E402
+from gaitwarp.sim.gait_env import GaitEnv, GaitEnvConfig  # noqa: E402
+from gaitwarp.sim.reference_motion import ReferenceMotion  # noqa: E402
+from gaitwarp.sim.usd_asset import load_usd_asset  # noqa: E402
+
+NORMATIVE = os.path.join(REPO, "..", "shared", "data", "gait", "normative_schwartz2008.json")
+GRID = (0.75, 1.0, 1.25)
+# Sagittal angles as the clinic reports them, from our joint coordinates (right leg; the model faces +z,
+# +x is its left): hip flexion = -FemurR x-angle, knee flexion = +TibiaR angle, ankle dorsiflexion = -TalusR x-angle.
+SAGITTAL = {"hip": ("FemurR", 0, -1.0, "HipAngles"), "knee": ("TibiaR", 0, 1.0, "KneeAngles"),
+            "ankle": ("TalusR", 0, -1.0, "AnkleAngles")}
+
+
+def load_muscle_network(payload: dict, device) -> MuscleCoordinationNetwork:
+    """The muscle network of a ``train_policy.py`` export."""
+    state = payload["muscle_network"]
+    sizes = [state[f"layers.{i}.weight"].shape for i in range(len(state) // 2)]
+    network = MuscleCoordinationNetwork(sizes[0][1], sizes[-1][0], hidden=tuple(s[0] for s in sizes[:-1]))
+    network.load_state_dict(state)
+    return network.to(device).eval()
+
+
+def load_policy(payload: dict, path: str, num_obs: int, num_actions: int, device) -> ActorCritic:
+    """The policy (with its observation normaliser) of a ``train_policy.py`` export, checked against the env."""
+    if payload["num_obs"] != num_obs or payload["num_actions"] != num_actions:
+        raise ValueError(f"{path}: policy for {payload['num_obs']} observations / {payload['num_actions']} actions, "
+                         f"the environment has {num_obs} / {num_actions}")
+    actor_critic = ActorCritic(num_obs, num_actions, ActorCriticConfig(**{
+        k: tuple(v) if isinstance(v, list) else v for k, v in payload["policy_config"].items()}))
+    actor_critic.load_state_dict(payload["policy"], strict=False)
+    return actor_critic.to(device).eval()
+
+
+def rollout(env: GaitEnv, policy: ActorCritic, seconds: float, angle_dofs: dict[str, int]):
+    """Runs every agent for ``seconds``; returns fallen [A], forward speed [A] and (phase, angles) samples."""
+    steps = int(round(seconds / env.control_dt))
+    obs = env.reset()
+    fallen = torch.zeros(env.num_envs, dtype=torch.bool, device=env.device)
+    distance = torch.zeros(env.num_envs, device=env.device)
+    phases, angles = [], []
+    with torch.no_grad():
+        for _ in range(steps):
+            before = env.sim.torch("body_q")[:, 0, 2].clone()
+            obs, _, done, extras = env.step(policy.act_inference(obs))
+            fell = done & ~extras["time_outs"]
+            # Distance walked by agents that have not fallen yet (a fall restarts the agent).
+            distance += torch.where(fallen | done, torch.zeros_like(before), env.sim.torch("body_q")[:, 0, 2] - before)
+            fallen |= fell
+            q = env.sim.torch("joint_q")
+            phases.append((env.phase % 1.0).cpu().numpy())
+            angles.append({k: q[:, c].cpu().numpy() for k, c in angle_dofs.items()})
+    return fallen.cpu().numpy(), (distance / seconds).cpu().numpy(), phases, angles
+
+
+def normative_band(joint: str):
+    """(percent of cycle [51], lower [51], upper [51]) of the 'Free' speed sagittal angle [deg]."""
+    with open(NORMATIVE) as f:
+        rows = np.array(json.load(f)["Schwartz2008"]["Free"][SAGITTAL[joint][3]]["X"])
+    return rows[:, 0], rows[:, 1], rows[:, 2]
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--policy", required=True, help="policy.pt written by scripts/train_policy.py")
+    parser.add_argument("--device", default=None)
+    parser.add_argument("--agents", type=int, default=64, help="agents per healthy grid cell and / 9 x for full range")
+    parser.add_argument("--seconds", type=float, default=10.0)
+    parser.add_argument("--out", default=os.path.join(REPO, "reports"))
+    args = parser.parse_args(argv)
+    if not os.path.isfile(args.policy):
+        parser.error(f"--policy {args.policy!r}: file not found (train one with scripts/train_policy.py)")
+    spec = load_usd_asset()
+    reference = ReferenceMotion.from_bvh(spec)
+    layout = ConditionLayout.from_spec(spec)
+    device = wp.get_device(args.device)
+    torch_device = wp.device_to_torch(device)
+    count = args.agents * len(GRID) ** 2
+    # Healthy anatomy on the stride x cadence grid.
+    healthy = Conditions.healthy(layout, count, torch_device)
+    grid = torch.tensor([(s, c) for s in GRID for c in GRID], device=torch_device).repeat_interleave(args.agents, 0)
+    healthy.gait[:] = grid
+    sampler = ConditionSampler(layout, device=torch_device)
+    joint_coords = {}
+    coord = 7
+    for b in range(1, spec.body_count):
+        for k in range(spec.joint_dof_count[b]):
+            for name, (body, axis, _, _) in SAGITTAL.items():
+                if spec.body_name[b] == body and k == axis:
+                    joint_coords[name] = coord
+            coord += 1
+
+    payload = load_checkpoint(args.policy, map_location="cpu")
+    network = load_muscle_network(payload, torch_device)
+
+    def make_env(conditions):
+        env = GaitEnv(spec, conditions.agent_count, reference, network, sampler, device=device.alias,
+                      config=GaitEnvConfig(horizon=10 ** 9), seed=1)
+        env.sim.set_conditions(conditions)
+        return env
+
+    env = make_env(healthy)
+    policy = load_policy(payload, args.policy, env.num_obs, env.num_actions, torch_device)
+    fallen_h, speed_h, phases, angles = rollout(env, policy, args.seconds, joint_coords)
+    target_h = env.target_speed().cpu().numpy()
+    full = sampler.sample(count, torch.Generator(device=torch_device).manual_seed(7), level=1.0)
+    fallen_f, _, _, _ = rollout(make_env(full), policy, args.seconds, joint_coords)
+
+    # Joint angles of the healthy reference gait (stride = cadence = 1), binned by phase into 51 points.
+    centre = (grid[:, 0] == 1.0) & (grid[:, 1] == 1.0)
+    centre = (centre.cpu().numpy()) & ~fallen_h
+    report_angles, band_fraction = {}, {}
+    ph = np.concatenate(phases)
+    bins = np.clip((ph * 50).round().astype(int), 0, 50)
+    for joint, (_, _, sign, _) in SAGITTAL.items():
+        values = np.degrees(sign * np.concatenate([a[joint] for a in angles]))
+        pct, lo, hi = normative_band(joint)
+        mask = np.tile(centre, len(angles))
+        mean = np.array([values[mask & (bins == i)].mean() if np.any(mask & (bins == i)) else np.nan for i in range(51)])
+        report_angles[joint] = mean.tolist()
+        band_fraction[joint] = float(np.mean((mean >= lo) & (mean <= hi))) if np.isfinite(mean).any() else 0.0
+    band_fraction["mean"] = float(np.mean([band_fraction[j] for j in SAGITTAL]))
+    ok = ~fallen_h
+    speed_error = float(np.mean(np.abs(speed_h[ok] - target_h[ok]) / target_h[ok])) if ok.any() else None
+    report = {
+        "date": datetime.date.today().isoformat(),
+        "checkpoint": os.path.relpath(os.path.abspath(args.policy), REPO),
+        "command": "python scripts/eval_policy.py " + " ".join(argv if argv is not None else sys.argv[1:]),
+        "device": device.alias, "seconds": args.seconds, "agents": count,
+        "healthy_fall_rate": float(fallen_h.mean()), "full_range_fall_rate": float(fallen_f.mean()),
+        "speed_rel_error": speed_error, "normative_band_fraction": band_fraction,
+        "healthy_joint_angles_deg": report_angles,
+        "mean_activation": float(env.sim.torch("activation").mean()),
+    }
+    os.makedirs(args.out, exist_ok=True)
+    path = os.path.join(args.out, "policy_eval.json")
+    with open(path + ".tmp", "w") as f:
+        json.dump(report, f, indent=2)
+    os.replace(path + ".tmp", path)
+    _plot(report_angles, os.path.join(args.out, "policy_joint_angles.png"))
+    print(json.dumps({k: v for k, v in report.items() if k != "healthy_joint_angles_deg"}, indent=1))
+
+
+def _plot(angles: dict, path: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 3, figsize=(12, 3.5))
+    for ax, (joint, mean) in zip(axes, angles.items()):
+        pct, lo, hi = normative_band(joint)
+        ax.fill_between(pct, lo, hi, color="0.8", label="normative (Schwartz 2008, free speed)")
+        ax.plot(pct, mean, color="C0", label="simulated (healthy, stride = cadence = 1)")
+        ax.set_title(f"{joint} ({'flexion' if joint != 'ankle' else 'dorsiflexion'}) [deg]")
+        ax.set_xlabel("gait cycle [%]")
+    axes[0].legend(fontsize=7, loc="lower left")
+    fig.tight_layout()
+    fig.savefig(path + ".tmp.png", dpi=100)
+    plt.close(fig)
+    os.replace(path + ".tmp.png", path)
+
+
+if __name__ == "__main__":
+    main()
