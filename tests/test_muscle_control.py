@@ -101,7 +101,7 @@ def test_muscle_regression_realises_the_desired_torque(spec):
     a_star = 0.3 * torch.rand((x.shape[0], spec.muscle_count), generator=gen)
     x[:, N:] = 0.0
     x[:, N:] = muscle_torque_error(x, a_star, trainer.entry_muscle, trainer.entry_dof, 50)
-    before = float(trainer.loss(x)[1])
+    before = float(trainer.loss(x)[1].detach())
     stats = trainer.train(torch.Generator().manual_seed(5))
-    after = float(trainer.loss(x)[1])
+    after = float(trainer.loss(x)[1].detach())
     assert after < 0.5 * before, (before, after, stats)
