@@ -111,21 +111,24 @@ def eval_muscle_jacobians(
 
 
 @wp.kernel
-def eval_passive_torque(
+def eval_dof_torque(
     # Model:
     dof_entry_start: wp.array[int],
     dof_entry: wp.array[int],
     entry_muscle: wp.array[int],
     # Data in:
     moment_arm: wp.array2d[float],
-    muscle_passive_tension: wp.array2d[float],
+    muscle_tension: wp.array2d[float],
     # outputs
-    jtp_out: wp.array2d[float],
+    torque_out: wp.array2d[float],
 ):
-    """J^T P: passive muscle torque on each DoF [N m], [agents, dofs]."""
+    """Generalized force of the muscles' tensions on each DoF, J^T tension [N m], [agents, dofs]; 0 on the root.
+
+    With the passive tensions this is J^T P; with the total tensions, the force the step applies.
+    """
     agent, d = wp.tid()
     tau = float(0.0)
     for i in range(dof_entry_start[d], dof_entry_start[d + 1]):
         e = dof_entry[i]
-        tau += moment_arm[agent, e] * muscle_passive_tension[agent, entry_muscle[e]]
-    jtp_out[agent, d] = tau
+        tau += moment_arm[agent, e] * muscle_tension[agent, entry_muscle[e]]
+    torque_out[agent, d] = tau

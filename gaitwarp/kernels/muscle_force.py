@@ -1,8 +1,8 @@
 """Muscle force stage: activation dynamics and tension, and the tension's action on the skeleton.
 
-Launch dimensions are (agents, muscles) and (agents, DoF). The simulator applies muscles as generalized
-forces J^T tension (``control.joint_f``): the same forces as pulling on every anchor body (which
-:func:`apply_muscle_tension` does, as a reference and for inspection), without the atomics.
+Launch dimension (agents, muscles). The simulator applies muscles as generalized forces J^T tension
+(``control.joint_f``, :func:`gaitwarp.kernels.moment_arm.eval_dof_torque`): the same forces as pulling on
+every anchor body, which :func:`apply_muscle_tension` does as a reference and for inspection.
 """
 
 import warp as wp
@@ -33,28 +33,6 @@ def advance_activation(
         a = activation_step(muscle_activation_in[agent, m], u, dt)
     muscle_activation_out[agent, m] = a
     muscle_tension_out[agent, m] = a * muscle_active_tension[agent, m] + muscle_passive_tension[agent, m]
-
-
-@wp.kernel
-def eval_joint_forces(
-    # Model:
-    dof_count: int,
-    dof_entry_start: wp.array[int],
-    dof_entry: wp.array[int],
-    entry_muscle: wp.array[int],
-    # Data in:
-    moment_arm: wp.array2d[float],
-    muscle_tension: wp.array2d[float],
-    # outputs
-    joint_f_out: wp.array[float],
-):
-    """Generalized muscle force J^T tension on each DoF [N m] into Newton's flat joint_f; 0 on the root."""
-    agent, d = wp.tid()
-    tau = float(0.0)
-    for i in range(dof_entry_start[d], dof_entry_start[d + 1]):
-        e = dof_entry[i]
-        tau += moment_arm[agent, e] * muscle_tension[agent, entry_muscle[e]]
-    joint_f_out[agent * dof_count + d] = tau
 
 
 @wp.kernel

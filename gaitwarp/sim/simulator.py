@@ -65,6 +65,7 @@ class Simulator:
         self.state = self.model.state()
         self._state_next = self.model.state()
         self.control = self.model.control()
+        self._joint_f_per_agent = self.control.joint_f.reshape((A, msm.dof_count))
 
         def zeros(shape, dtype=float):
             return wp.zeros(shape, dtype=dtype, device=self.device)
@@ -155,7 +156,7 @@ class Simulator:
             mm.entry_dof, mm.dof_body, ms.anchor_world, ms.waypoint_pull, ms.dof_axis, ms.dof_origin,
             ms.active_tension,
         ], outputs=[ms.moment_arm, ms.jta])
-        wp.launch(moment_arm.eval_passive_torque, dim=(A, msm.dof_count), device=self.device, inputs=[
+        wp.launch(moment_arm.eval_dof_torque, dim=(A, msm.dof_count), device=self.device, inputs=[
             mm.dof_entry_start, mm.dof_entry, mm.entry_muscle, ms.moment_arm, ms.passive_tension], outputs=[ms.jtp])
 
     def advance_activation(self) -> None:
@@ -169,9 +170,9 @@ class Simulator:
     def apply_muscle_forces(self) -> None:
         """Writes the generalized muscle forces J^T tension into ``control.joint_f`` [N m] (0 on the root)."""
         msm, ms, mm = self.msm, self.muscle_state, self.msm.muscles
-        wp.launch(muscle_force.eval_joint_forces, dim=(msm.agent_count, msm.dof_count), device=self.device,
-                  inputs=[msm.dof_count, mm.dof_entry_start, mm.dof_entry, mm.entry_muscle, ms.moment_arm, ms.tension],
-                  outputs=[self.control.joint_f])
+        wp.launch(moment_arm.eval_dof_torque, dim=(msm.agent_count, msm.dof_count), device=self.device,
+                  inputs=[mm.dof_entry_start, mm.dof_entry, mm.entry_muscle, ms.moment_arm, ms.tension],
+                  outputs=[self._joint_f_per_agent])
 
     def muscle_body_wrenches(self) -> wp.array:
         """The muscles' pull on every body as world wrenches at the COMs (force, torque), [A * B], for
