@@ -35,7 +35,7 @@ from gaitwarp.sim.gait_env import GaitEnv, GaitEnvConfig  # noqa: E402
 from gaitwarp.sim.reference_motion import ReferenceMotion  # noqa: E402
 from gaitwarp.sim.usd_asset import load_usd_asset  # noqa: E402
 
-NORMATIVE = os.path.join(REPO, "..", "shared", "data", "gait", "normative_schwartz2008.json")
+NORMATIVE = os.path.join(REPO, "assets", "data", "normative_schwartz2008.json")
 GRID = (0.75, 1.0, 1.25)
 # Sagittal angles as the clinic reports them, from our joint coordinates (right leg; the model faces +z,
 # +x is its left): hip flexion = -FemurR x-angle, knee flexion = +TibiaR angle, ankle dorsiflexion = -TalusR x-angle.

@@ -209,3 +209,11 @@ def test_error_names_the_line(tmp_path):
 def test_missing_file(tmp_path):
     with pytest.raises(FileNotFoundError, match="BVH file not found"):
         read_bvh(tmp_path / "nope.bvh")
+
+
+def test_shipped_reference_motion_is_the_source_file():
+    """assets/motion/walk.bvh is the model's walking cycle, unchanged (the package reads the shipped copy)."""
+    import pathlib
+
+    repo = pathlib.Path(__file__).resolve().parents[1]
+    assert (repo / "assets" / "motion" / "walk.bvh").read_bytes() == (repo.parent / "shared" / "model" / "walk.bvh").read_bytes()

@@ -55,8 +55,8 @@ from .conditions import GAIT_NAMES, Conditions
 from .muscle_layout import quat_to_matrix
 from .spec import JOINT_DOF_COUNT, JointType, MusculoskeletonSpec
 
-DEFAULT_BVH = Path(__file__).resolve().parents[3] / "shared" / "model" / "walk.bvh"
-"""The healthy walking cycle of the shared model folder (``../shared/model/walk.bvh`` beside the repo)."""
+DEFAULT_BVH = Path(__file__).resolve().parents[2] / "assets" / "motion" / "walk.bvh"
+"""The healthy walking cycle shipped with the project (``assets/motion/walk.bvh``, from Generative GaitNet)."""
 
 MIRROR = np.diag([-1.0, 1.0, 1.0])
 """The sagittal reflection x -> -x (the model's left/right axis is x, its forward axis +z)."""
