@@ -26,6 +26,7 @@ import warp as wp
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
 
+from gaitwarp.gait.angles import SAGITTAL, band_fraction, plot_sagittal, sagittal_coordinates  # noqa: E402
 from gaitwarp.learn.checkpoint import load_checkpoint  # noqa: E402
 from gaitwarp.learn.muscle_net import MuscleCoordinationNetwork  # noqa: E402
 from gaitwarp.learn.ppo import ActorCritic, ActorCriticConfig  # noqa: E402
@@ -35,12 +36,9 @@ from gaitwarp.sim.gait_env import GaitEnv, GaitEnvConfig  # noqa: E402
 from gaitwarp.sim.reference_motion import ReferenceMotion  # noqa: E402
 from gaitwarp.sim.usd_asset import load_usd_asset  # noqa: E402
 
-NORMATIVE = os.path.join(REPO, "assets", "data", "normative_schwartz2008.json")
 GRID = (0.75, 1.0, 1.25)
-# Sagittal angles as the clinic reports them, from our joint coordinates (right leg; the model faces +z,
-# +x is its left): hip flexion = -FemurR x-angle, knee flexion = +TibiaR angle, ankle dorsiflexion = -TalusR x-angle.
-SAGITTAL = {"hip": ("FemurR", 0, -1.0, "HipAngles"), "knee": ("TibiaR", 0, 1.0, "KneeAngles"),
-            "ankle": ("TalusR", 0, -1.0, "AnkleAngles")}
+RIGHT_HEEL_STRIKE_PHASE = 0.34
+"""Phase of the reference cycle at which the right heel strikes (by ankle speed; the cycle starts in left stance)."""
 
 
 def load_muscle_network(payload: dict, device) -> MuscleCoordinationNetwork:
@@ -84,13 +82,6 @@ def rollout(env: GaitEnv, policy: ActorCritic, seconds: float, angle_dofs: dict[
     return fallen.cpu().numpy(), (distance / seconds).cpu().numpy(), phases, angles
 
 
-def normative_band(joint: str):
-    """(percent of cycle [51], lower [51], upper [51]) of the 'Free' speed sagittal angle [deg]."""
-    with open(NORMATIVE) as f:
-        rows = np.array(json.load(f)["Schwartz2008"]["Free"][SAGITTAL[joint][3]]["X"])
-    return rows[:, 0], rows[:, 1], rows[:, 2]
-
-
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--policy", required=True, help="policy.pt written by scripts/train_policy.py")
@@ -112,14 +103,7 @@ def main(argv=None):
     grid = torch.tensor([(s, c) for s in GRID for c in GRID], device=torch_device).repeat_interleave(args.agents, 0)
     healthy.gait[:] = grid
     sampler = ConditionSampler(layout, device=torch_device)
-    joint_coords = {}
-    coord = 7
-    for b in range(1, spec.body_count):
-        for k in range(spec.joint_dof_count[b]):
-            for name, (body, axis, _, _) in SAGITTAL.items():
-                if spec.body_name[b] == body and k == axis:
-                    joint_coords[name] = coord
-            coord += 1
+    joint_coords = sagittal_coordinates(spec, "R")
 
     payload = load_checkpoint(args.policy, map_location="cpu")
     network = load_muscle_network(payload, torch_device)
@@ -140,17 +124,17 @@ def main(argv=None):
     # Joint angles of the healthy reference gait (stride = cadence = 1), binned by phase into 51 points.
     centre = (grid[:, 0] == 1.0) & (grid[:, 1] == 1.0)
     centre = (centre.cpu().numpy()) & ~fallen_h
-    report_angles, band_fraction = {}, {}
-    ph = np.concatenate(phases)
+    # Phase 0 of the reference cycle is not a heel strike: the right heel strikes at RIGHT_HEEL_STRIKE_PHASE.
+    report_angles, fractions = {}, {}
+    ph = (np.concatenate(phases) - RIGHT_HEEL_STRIKE_PHASE) % 1.0
     bins = np.clip((ph * 50).round().astype(int), 0, 50)
-    for joint, (_, _, sign, _) in SAGITTAL.items():
+    for joint, (_, sign, _) in SAGITTAL.items():
         values = np.degrees(sign * np.concatenate([a[joint] for a in angles]))
-        pct, lo, hi = normative_band(joint)
         mask = np.tile(centre, len(angles))
         mean = np.array([values[mask & (bins == i)].mean() if np.any(mask & (bins == i)) else np.nan for i in range(51)])
         report_angles[joint] = mean.tolist()
-        band_fraction[joint] = float(np.mean((mean >= lo) & (mean <= hi))) if np.isfinite(mean).any() else 0.0
-    band_fraction["mean"] = float(np.mean([band_fraction[j] for j in SAGITTAL]))
+        fractions[joint] = band_fraction(mean, joint) if np.isfinite(mean).any() else 0.0
+    fractions["mean"] = float(np.mean([fractions[j] for j in SAGITTAL]))
     ok = ~fallen_h
     speed_error = float(np.mean(np.abs(speed_h[ok] - target_h[ok]) / target_h[ok])) if ok.any() else None
     report = {
@@ -159,7 +143,7 @@ def main(argv=None):
         "command": "python scripts/eval_policy.py " + " ".join(argv if argv is not None else sys.argv[1:]),
         "device": device.alias, "seconds": args.seconds, "agents": count,
         "healthy_fall_rate": float(fallen_h.mean()), "full_range_fall_rate": float(fallen_f.mean()),
-        "speed_rel_error": speed_error, "normative_band_fraction": band_fraction,
+        "speed_rel_error": speed_error, "normative_band_fraction": fractions,
         "healthy_joint_angles_deg": report_angles,
         "mean_activation": float(env.sim.torch("activation").mean()),
     }
@@ -168,28 +152,9 @@ def main(argv=None):
     with open(path + ".tmp", "w") as f:
         json.dump(report, f, indent=2)
     os.replace(path + ".tmp", path)
-    _plot(report_angles, os.path.join(args.out, "policy_joint_angles.png"))
+    plot_sagittal({"simulated (healthy, stride = cadence = 1)": {k: np.array(v) for k, v in report_angles.items()}},
+                  os.path.join(args.out, "policy_joint_angles.png"), title=os.path.basename(args.policy))
     print(json.dumps({k: v for k, v in report.items() if k != "healthy_joint_angles_deg"}, indent=1))
-
-
-def _plot(angles: dict, path: str) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, 3, figsize=(12, 3.5))
-    for ax, (joint, mean) in zip(axes, angles.items()):
-        pct, lo, hi = normative_band(joint)
-        ax.fill_between(pct, lo, hi, color="0.8", label="normative (Schwartz 2008, free speed)")
-        ax.plot(pct, mean, color="C0", label="simulated (healthy, stride = cadence = 1)")
-        ax.set_title(f"{joint} ({'flexion' if joint != 'ankle' else 'dorsiflexion'}) [deg]")
-        ax.set_xlabel("gait cycle [%]")
-    axes[0].legend(fontsize=7, loc="lower left")
-    fig.tight_layout()
-    fig.savefig(path + ".tmp.png", dpi=100)
-    plt.close(fig)
-    os.replace(path + ".tmp.png", path)
 
 
 if __name__ == "__main__":

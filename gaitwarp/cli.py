@@ -1,0 +1,255 @@
+"""The ``gaitwarp`` command: one subcommand per workflow.
+
+    gaitwarp import TRIAL.c3d --static STATIC.c3d --out out/trial     # real gait in: M, conditions, plots
+    gaitwarp export-usd --c3d TRIAL.c3d --static STATIC.c3d --out walk.usda
+    gaitwarp export-usd --reference --stride 1.1 --cadence 0.9 --out ref.usda
+    gaitwarp simulate --agents 8 --seconds 2 --out out/sim            # PD-held standing, or --policy
+    gaitwarp demo --out out/demo                                      # the shipped trial, end to end
+    gaitwarp bench | train | evaluate ...                              # the scripts under scripts/
+
+A later stage adds its subcommand with :func:`subcommand` (name, help) on a function taking the parsed
+arguments; its ``configure(parser)`` attribute adds the options.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import runpy
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+SHIPPED_TRIAL = REPO / "assets" / "data" / "walk_markers_dynamic.c3d"
+SHIPPED_STATIC = REPO / "assets" / "data" / "walk_markers_static.c3d"
+SHIPPED_POLICY = REPO / "assets" / "policy" / "policy.pt"
+
+_SUBCOMMANDS: dict[str, tuple[str, object]] = {}
+
+
+def subcommand(name: str, help: str):
+    """Registers ``fn(args)`` as ``gaitwarp <name>``; ``fn.configure(parser)`` adds its options."""
+    def register(fn):
+        _SUBCOMMANDS[name] = (help, fn)
+        return fn
+    return register
+
+
+def _options(configure):
+    def attach(fn):
+        fn.configure = configure
+        return fn
+    return attach
+
+
+def _spec():
+    from .sim.usd_asset import load_usd_asset
+
+    return load_usd_asset()
+
+
+def _import(args_c3d: str, args_static: str):
+    from .gait import import_trial
+
+    for path, what in ((args_c3d, "trial"), (args_static, "static trial")):
+        if not os.path.isfile(path):
+            raise SystemExit(f"gaitwarp: {what} {path!r}: file not found")
+    return import_trial(args_c3d, args_static, _spec())
+
+
+def _trial_curves(spec, gait, side: str):
+    """Sagittal angles [51] of the trial's first measured cycle of the start foot."""
+    from .gait.angles import cycle_curve, sagittal_angles
+
+    angles = sagittal_angles(spec, gait.joint_q, side)
+    t0, t1 = float(gait.cycle_time[0]), float(gait.cycle_time[1])
+    return {j: cycle_curve(v, gait.frame_time, t0, t1) for j, v in angles.items()}
+
+
+def _reference_curves(spec, reference, stride: float, cadence: float, side: str):
+    """Sagittal angles [51] of the reference cycle of one leg from its heel strike, found as in the trial
+    import (Zeni et al. 2008: the heel is farthest ahead of the pelvis at heel strike)."""
+    import torch
+
+    from .gait.angles import CYCLE_POINTS, sagittal_angles
+    from .sim.reference_motion import body_transforms
+
+    samples = 200
+    phase = torch.arange(samples, dtype=torch.float32) / samples
+    q, _ = reference.pose(phase, torch.full((samples,), stride), torch.full((samples,), cadence))
+    q = q.numpy()
+    _, origin = body_transforms(spec, q)
+    ahead = origin[:, spec.body_index("Talus" + side), 2] - origin[:, 0, 2]
+    strike = int(np.argmax(ahead))
+    angles = sagittal_angles(spec, q, side)
+    order = (np.arange(CYCLE_POINTS) / (CYCLE_POINTS - 1) * samples + strike).astype(int) % samples
+    return {j: v[order] for j, v in angles.items()}
+
+
+@subcommand("import", "read a C3D walking trial, fit the model, write the gait representation and plots")
+@_options(lambda p: (p.add_argument("c3d", help="dynamic (walking) trial"),
+                     p.add_argument("--static", required=True, help="static (standing) calibration trial"),
+                     p.add_argument("--out", default="out/trial", help="output folder")))
+def cmd_import(args) -> None:
+    from .gait.angles import band_fraction, plot_sagittal
+
+    start = time.perf_counter()
+    gait = _import(args.c3d, args.static)
+    spec = _spec()
+    os.makedirs(args.out, exist_ok=True)
+    side = "L" if gait.start_foot == "left" else "R"
+    curves = _trial_curves(spec, gait, side)
+    np.save(os.path.join(args.out, "gait_M.npy"), gait.M)
+    summary = {"c3d": args.c3d, "stride": gait.stride, "cadence": gait.cadence, "stride_length_m": gait.stride_length,
+               "cycle_duration_s": gait.cycle_duration, "skeleton_scales": gait.skeleton_scales,
+               "marker_rms_mm": gait.marker_rms_mm, "normative_band_fraction": {j: band_fraction(c, j) for j, c in curves.items()},
+               "seconds": time.perf_counter() - start}
+    with open(os.path.join(args.out, "gait.json"), "w") as f:
+        json.dump(summary, f, indent=2)
+    plot_sagittal({f"trial ({gait.start_foot} leg)": curves}, os.path.join(args.out, "joint_angles.png"),
+                  title=os.path.basename(args.c3d))
+    print(f"stride {gait.stride:.3f}, cadence {gait.cadence:.3f}, mean marker RMS "
+          f"{np.mean(list(gait.marker_rms_mm.values())):.1f} mm; wrote {args.out}/gait.json, gait_M.npy, joint_angles.png")
+
+
+@subcommand("export-usd", "write an imported trial or the reference walk as animated USD (UsdSkel + muscles)")
+@_options(lambda p: (p.add_argument("--c3d", help="dynamic trial to export"), p.add_argument("--static"),
+                     p.add_argument("--reference", action="store_true", help="export the reference cycle instead"),
+                     p.add_argument("--stride", type=float, default=1.0), p.add_argument("--cadence", type=float, default=1.0),
+                     p.add_argument("--cycles", type=int, default=2), p.add_argument("--out", default="out/walk.usda")))
+def cmd_export_usd(args) -> None:
+    from .export import GaitRecording, write_gait_usd
+
+    spec = _spec()
+    if args.reference:
+        recording = _reference_recording(spec, args.stride, args.cadence, args.cycles)
+    elif args.c3d and args.static:
+        gait = _import(args.c3d, args.static)
+        fps = 1.0 / float(np.median(np.diff(gait.frame_time)))
+        recording = GaitRecording.from_joint_q(spec, gait.joint_q, fps, name="trial")
+    else:
+        raise SystemExit("gaitwarp export-usd: give --c3d and --static, or --reference")
+    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+    write_gait_usd(args.out, spec, [recording])
+    print(f"wrote {args.out} ({recording.frame_count} frames at {recording.fps:g} fps)")
+
+
+def _reference_recording(spec, stride: float, cadence: float, cycles: int, fps: float = 60.0):
+    import torch
+
+    from .export import GaitRecording
+    from .sim.reference_motion import ReferenceMotion
+
+    reference = ReferenceMotion.from_bvh(spec)
+    frames = int(round(cycles * float(reference.cycle_duration(cadence)) * fps))
+    phase = torch.arange(frames, dtype=torch.float32) / fps / float(reference.cycle_duration(cadence))
+    q, _ = reference.pose(phase, torch.full((frames,), stride), torch.full((frames,), cadence))
+    return GaitRecording.from_joint_q(spec, q.numpy(), fps, name="reference")
+
+
+@subcommand("simulate", "simulate agents with sampled anatomies (PD-held standing, or a trained --policy)")
+@_options(lambda p: (p.add_argument("--agents", type=int, default=8), p.add_argument("--seconds", type=float, default=2.0),
+                     p.add_argument("--device", default=None), p.add_argument("--seed", type=int, default=0),
+                     p.add_argument("--out", default="out/sim")))
+def cmd_simulate(args) -> None:
+    import torch
+    from tqdm import tqdm
+
+    from .export import GaitRecorder, write_gait_usd
+    from .learn.samplers import ConditionSampler
+    from .sim.builder import build_model
+    from .sim.simulator import Simulator
+
+    spec = _spec()
+    msm = build_model(spec, args.agents, device=args.device, pd_gain_scale=10.0)
+    sim = Simulator(msm)
+    conditions = ConditionSampler(msm.condition_layout).sample(args.agents, torch.Generator().manual_seed(args.seed))
+    sim.set_conditions(conditions)
+    recorder = GaitRecorder(sim, 0)
+    steps = int(round(args.seconds / sim.config.dt))
+    for i in tqdm(range(steps), desc="simulate", unit="substep"):
+        sim.step()
+        if i % 16 == 0:
+            recorder.capture()
+    os.makedirs(args.out, exist_ok=True)
+    path = os.path.join(args.out, "agent0.usda")
+    write_gait_usd(path, spec, [recorder.recording(fps=30.0, name="agent0")])
+    pelvis = sim.torch("body_q")[:, 0, 1]
+    print(f"{args.agents} agents, {args.seconds} s: pelvis height {float(pelvis.min()):.3f}-{float(pelvis.max()):.3f} m, "
+          f"diverged {sim.diverged_agents().numel()}; wrote {path}")
+
+
+@subcommand("demo", "the shipped real trial: import, reference walk at its stride and cadence, plots and USD")
+@_options(lambda p: (p.add_argument("--out", default="out/demo"), p.add_argument("--device", default="cpu")))
+def cmd_demo(args) -> None:
+    from .export import GaitRecording, write_gait_usd
+    from .gait.angles import band_fraction, plot_sagittal
+    from .sim.reference_motion import ReferenceMotion
+
+    start = time.perf_counter()
+    spec = _spec()
+    gait = _import(str(SHIPPED_TRIAL), str(SHIPPED_STATIC))
+    side = "L" if gait.start_foot == "left" else "R"
+    trial = _trial_curves(spec, gait, side)
+    reference = ReferenceMotion.from_bvh(spec)
+    walk = _reference_curves(spec, reference, gait.stride, gait.cadence, side)
+    curves = {f"real trial ({gait.start_foot} leg)": trial,
+              f"reference walk at stride {gait.stride:.2f}, cadence {gait.cadence:.2f}": walk}
+    if SHIPPED_POLICY.exists():
+        print(f"a trained policy is shipped at {SHIPPED_POLICY}: simulate it with scripts/eval_policy.py")
+    else:
+        print("no trained walking policy is shipped yet (scripts/train_policy.py trains one): the simulated "
+              "walk is the reference cycle at the trial's stride and cadence")
+    os.makedirs(args.out, exist_ok=True)
+    plot_sagittal(curves, os.path.join(args.out, "joint_angles.png"), title="gaitwarp demo")
+    fps = 1.0 / float(np.median(np.diff(gait.frame_time)))
+    recordings = [GaitRecording.from_joint_q(spec, gait.joint_q, fps, name="trial"),
+                  _reference_recording(spec, gait.stride, gait.cadence, 2)]
+    write_gait_usd(os.path.join(args.out, "walks.usda"), spec, recordings)
+    comparison = {j: float(np.sqrt(np.mean((trial[j] - walk[j]) ** 2))) for j in trial}
+    report = {"stride": gait.stride, "cadence": gait.cadence, "skeleton_scales": gait.skeleton_scales,
+              "joint_rms_difference_deg": comparison,
+              "normative_band_fraction": {"trial": {j: band_fraction(c, j) for j, c in trial.items()},
+                                          "reference": {j: band_fraction(c, j) for j, c in walk.items()}},
+              "seconds": time.perf_counter() - start}
+    with open(os.path.join(args.out, "demo.json"), "w") as f:
+        json.dump(report, f, indent=2)
+    print(json.dumps(report, indent=1))
+    print(f"wrote {args.out}/joint_angles.png, walks.usda, demo.json in {report['seconds']:.1f} s")
+
+
+def _script(name: str):
+    def run(args) -> None:
+        path = REPO / "scripts" / f"{name}.py"
+        if not path.exists():
+            raise SystemExit(f"gaitwarp: {path} not found (these commands run from a source checkout)")
+        sys.argv = [str(path), *args.rest]
+        runpy.run_path(str(path), run_name="__main__")
+    return run
+
+
+for _name, _file, _help in (("bench", "bench_sim", "benchmark the substep (scripts/bench_sim.py; --help there)"),
+                            ("train", "train_policy", "train the walking policy (scripts/train_policy.py)"),
+                            ("evaluate", "eval_policy", "evaluate a trained policy (scripts/eval_policy.py)")):
+    _fn = _script(_file)
+    _fn.configure = lambda p: p.add_argument("rest", nargs=argparse.REMAINDER, help="options of the script")
+    subcommand(_name, _help)(_fn)
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(prog="gaitwarp", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="command", required=True)
+    for name, (help_text, fn) in _SUBCOMMANDS.items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        getattr(fn, "configure", lambda _: None)(p)
+        p.set_defaults(run=fn)
+    args = parser.parse_args(argv)
+    args.run(args)
+
+
+if __name__ == "__main__":
+    main()

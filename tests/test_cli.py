@@ -1,0 +1,44 @@
+"""The gaitwarp command line: help, import of the shipped trial, the demo, clear errors."""
+
+import json
+
+import numpy as np
+import pytest
+from pxr import Usd, UsdSkel
+
+from gaitwarp import cli
+
+
+def test_help_lists_every_subcommand(capsys):
+    with pytest.raises(SystemExit) as e:
+        cli.main(["--help"])
+    assert e.value.code == 0
+    out = capsys.readouterr().out
+    for name in ("import", "export-usd", "simulate", "demo", "bench", "train", "evaluate"):
+        assert name in out
+
+
+def test_import_writes_the_gait_and_plot(tmp_path):
+    cli.main(["import", str(cli.SHIPPED_TRIAL), "--static", str(cli.SHIPPED_STATIC), "--out", str(tmp_path)])
+    summary = json.loads((tmp_path / "gait.json").read_text())
+    assert 0.75 <= summary["stride"] <= 1.25 and 0.75 <= summary["cadence"] <= 1.25
+    assert np.load(tmp_path / "gait_M.npy").shape == (60, 101)
+    assert (tmp_path / "joint_angles.png").stat().st_size > 10_000
+    # The real trial's knee is inside the normative band for most of the cycle.
+    assert summary["normative_band_fraction"]["knee"] > 0.6
+
+
+def test_demo_writes_plots_usd_and_report(tmp_path):
+    cli.main(["demo", "--out", str(tmp_path)])
+    report = json.loads((tmp_path / "demo.json").read_text())
+    assert set(report["joint_rms_difference_deg"]) == {"hip", "knee", "ankle"}
+    assert all(v < 20.0 for v in report["joint_rms_difference_deg"].values())
+    stage = Usd.Stage.Open(str(tmp_path / "walks.usda"))
+    skeletons = [p for p in stage.Traverse() if p.IsA(UsdSkel.Skeleton)]
+    assert len(skeletons) == 2  # the real trial and the reference walk side by side
+    assert (tmp_path / "joint_angles.png").exists()
+
+
+def test_missing_trial_is_a_clear_error(tmp_path):
+    with pytest.raises(SystemExit, match=r"trial '.*nope\.c3d': file not found"):
+        cli.main(["import", str(tmp_path / "nope.c3d"), "--static", str(cli.SHIPPED_STATIC), "--out", str(tmp_path)])
