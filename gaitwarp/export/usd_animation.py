@@ -62,13 +62,13 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import tempfile
 from collections.abc import Sequence
 
 import numpy as np
 
 from ..sim.muscle_layout import compute_anchors, quat_to_matrix
 from ..sim.spec import MusculoskeletonSpec
+from ..sim.usd_asset import export_layer_atomically
 
 WORLD_PATH = "/World"
 """The stage's default prim; recordings and the ground plane live under it."""
@@ -529,15 +529,4 @@ def write_gait_usd(path: str | os.PathLike, spec: MusculoskeletonSpec, recording
                 for t, value in zip(attr_times, values):
                     layer.SetTimeSample(attr_path, float(t), value)
 
-    folder = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".tmp" + ext, dir=folder)
-    os.close(fd)
-    try:
-        if not layer.Export(tmp):
-            raise OSError(f"{tmp}: USD export failed")
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
+    export_layer_atomically(layer, path)

@@ -394,11 +394,18 @@ def write_usd_asset(spec: MusculoskeletonSpec, path: str) -> None:
             if r.group:
                 _custom(conditions, f"{r.kind}:{r.name}:group", T.String, r.group)
 
+    export_layer_atomically(stage.GetRootLayer(), path)
+
+
+def export_layer_atomically(layer, path: str) -> None:
+    """Exports a USD layer to ``path`` through a temporary file in the same folder and a rename, so a
+    reader never sees a half-written file (the format follows the temporary name's extension)."""
     folder = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".tmp.usda", dir=folder)
+    ext = os.path.splitext(path)[1] or ".usda"
+    fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".tmp" + ext, dir=folder)
     os.close(fd)
     try:
-        if not stage.GetRootLayer().Export(tmp):
+        if not layer.Export(tmp):
             raise OSError(f"{tmp}: USD export failed")
         os.chmod(tmp, 0o644)
         os.replace(tmp, path)
