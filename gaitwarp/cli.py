@@ -151,8 +151,9 @@ def _reference_recording(spec, stride: float, cadence: float, cycles: int, fps: 
     return GaitRecording.from_joint_q(spec, q.numpy(), fps, name="reference")
 
 
-@subcommand("simulate", "simulate agents with sampled anatomies (PD-held standing, or a trained --policy)")
+@subcommand("simulate", "simulate agents with sampled anatomies: walking with a trained --policy, else PD-held standing")
 @_options(lambda p: (p.add_argument("--agents", type=int, default=8), p.add_argument("--seconds", type=float, default=2.0),
+                     p.add_argument("--policy", help="policy.pt from scripts/train_policy.py (walk); none: stand"),
                      p.add_argument("--device", default=None), p.add_argument("--seed", type=int, default=0),
                      p.add_argument("--out", default="out/sim")))
 def cmd_simulate(args) -> None:
@@ -161,26 +162,95 @@ def cmd_simulate(args) -> None:
 
     from .export import GaitRecorder, write_gait_usd
     from .learn.samplers import ConditionSampler
-    from .sim.builder import build_model
-    from .sim.simulator import Simulator
+    from .sim.conditions import ConditionLayout
 
     spec = _spec()
-    msm = build_model(spec, args.agents, device=args.device, pd_gain_scale=10.0)
-    sim = Simulator(msm)
-    conditions = ConditionSampler(msm.condition_layout).sample(args.agents, torch.Generator().manual_seed(args.seed))
-    sim.set_conditions(conditions)
-    recorder = GaitRecorder(sim, 0)
-    steps = int(round(args.seconds / sim.config.dt))
-    for i in tqdm(range(steps), desc="simulate", unit="substep"):
-        sim.step()
-        if i % 16 == 0:
-            recorder.capture()
+    layout = ConditionLayout.from_spec(spec)
+    conditions = ConditionSampler(layout).sample(args.agents, torch.Generator().manual_seed(args.seed))
     os.makedirs(args.out, exist_ok=True)
+    if args.policy:
+        sim, recorder, activations, phases = _walk(spec, layout, args, conditions)
+    else:
+        from .sim.builder import build_model
+        from .sim.simulator import Simulator
+
+        sim = Simulator(build_model(spec, args.agents, device=args.device, pd_gain_scale=10.0))
+        sim.set_conditions(conditions)
+        recorder, activations, phases = GaitRecorder(sim, 0), None, None
+        for i in tqdm(range(int(round(args.seconds / sim.config.dt))), desc="simulate (standing)", unit="substep"):
+            sim.step()
+            if i % 16 == 0:
+                recorder.capture()
     path = os.path.join(args.out, "agent0.usda")
     write_gait_usd(path, spec, [recorder.recording(fps=30.0, name="agent0")])
+    if activations is not None:
+        _plot_activations(spec, np.array(activations), np.array(phases), os.path.join(args.out, "activations.png"))
     pelvis = sim.torch("body_q")[:, 0, 1]
     print(f"{args.agents} agents, {args.seconds} s: pelvis height {float(pelvis.min()):.3f}-{float(pelvis.max()):.3f} m, "
-          f"diverged {sim.diverged_agents().numel()}; wrote {path}")
+          f"diverged {sim.diverged_agents().numel()}; wrote {args.out}")
+
+
+def _walk(spec, layout, args, conditions):
+    """Rolls out a trained policy; returns the simulator, agent 0's recorder, its activations and phases."""
+    import torch
+    from tqdm import tqdm
+
+    import warp as wp
+
+    from .export import GaitRecorder
+    from .learn.checkpoint import load_checkpoint
+    from .learn.policy_io import load_muscle_network, load_policy
+    from .learn.samplers import ConditionSampler
+    from .sim.gait_env import GaitEnv, GaitEnvConfig
+    from .sim.reference_motion import ReferenceMotion
+
+    if not os.path.isfile(args.policy):
+        raise SystemExit(f"gaitwarp simulate: --policy {args.policy!r}: file not found")
+    device = wp.get_device(args.device)
+    torch_device = wp.device_to_torch(device)
+    payload = load_checkpoint(args.policy, map_location="cpu")
+    network = load_muscle_network(payload, torch_device)
+    env = GaitEnv(spec, args.agents, ReferenceMotion.from_bvh(spec), network,
+                  ConditionSampler(layout, device=torch_device), device=device.alias,
+                  config=GaitEnvConfig(horizon=10 ** 9), seed=args.seed)
+    env.sim.set_conditions(conditions.to(torch_device))
+    policy = load_policy(payload, args.policy, env.num_obs, env.num_actions, torch_device)
+    recorder = GaitRecorder(env.sim, 0)
+    obs = env.reset()
+    activations, phases = [], []
+    with torch.no_grad():
+        for _ in tqdm(range(int(round(args.seconds / env.control_dt))), desc="simulate (walking)", unit="step"):
+            obs, _, _, _ = env.step(policy.act_inference(obs))
+            recorder.capture()
+            activations.append(env.sim.torch("activation")[0].cpu().numpy())
+            phases.append(float(env.phase[0]) % 1.0)
+    return env.sim, recorder, activations, phases
+
+
+def _plot_activations(spec, activations: np.ndarray, phases: np.ndarray, path: str) -> None:
+    """PNG: mean activation of each muscle over the gait cycle (muscles x 50 phase bins), agent 0."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    bins = np.clip((phases * 50).astype(int), 0, 49)
+    image = np.full((activations.shape[1], 50), np.nan)
+    for b in range(50):
+        if np.any(bins == b):
+            image[:, b] = activations[bins == b].mean(0)
+    fig, ax = plt.subplots(figsize=(8, 10))
+    shown = ax.imshow(image, aspect="auto", cmap="magma", vmin=0.0, vmax=1.0, extent=(0, 100, len(image), 0))
+    ax.set_xlabel("reference cycle phase [%]")
+    ax.set_ylabel("muscle")
+    step = max(1, len(image) // 38)
+    ax.set_yticks(np.arange(0, len(image), step) + 0.5, [spec.muscle_name[i] for i in range(0, len(image), step)],
+                  fontsize=5)
+    fig.colorbar(shown, label="activation")
+    fig.tight_layout()
+    fig.savefig(path + ".tmp.png", dpi=100)
+    plt.close(fig)
+    os.replace(path + ".tmp.png", path)
 
 
 @subcommand("demo", "the shipped real trial: import, reference walk at its stride and cadence, plots and USD")
@@ -241,6 +311,9 @@ for _name, _file, _help in (("bench", "bench_sim", "benchmark the substep (scrip
 
 
 def main(argv=None) -> None:
+    import warp as wp
+
+    wp.config.quiet = True  # no per-module load lines in user-facing output
     parser = argparse.ArgumentParser(prog="gaitwarp", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True)
     for name, (help_text, fn) in _SUBCOMMANDS.items():

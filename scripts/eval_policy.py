@@ -28,8 +28,8 @@ sys.path.insert(0, REPO)
 
 from gaitwarp.gait.angles import SAGITTAL, band_fraction, plot_sagittal, sagittal_coordinates  # noqa: E402
 from gaitwarp.learn.checkpoint import load_checkpoint  # noqa: E402
-from gaitwarp.learn.muscle_net import MuscleCoordinationNetwork  # noqa: E402
-from gaitwarp.learn.ppo import ActorCritic, ActorCriticConfig  # noqa: E402
+from gaitwarp.learn.policy_io import load_muscle_network, load_policy  # noqa: E402
+from gaitwarp.learn.ppo import ActorCritic  # noqa: E402
 from gaitwarp.learn.samplers import ConditionSampler  # noqa: E402
 from gaitwarp.sim.conditions import ConditionLayout, Conditions  # noqa: E402
 from gaitwarp.sim.gait_env import GaitEnv, GaitEnvConfig  # noqa: E402
@@ -39,26 +39,6 @@ from gaitwarp.sim.usd_asset import load_usd_asset  # noqa: E402
 GRID = (0.75, 1.0, 1.25)
 RIGHT_HEEL_STRIKE_PHASE = 0.34
 """Phase of the reference cycle at which the right heel strikes (by ankle speed; the cycle starts in left stance)."""
-
-
-def load_muscle_network(payload: dict, device) -> MuscleCoordinationNetwork:
-    """The muscle network of a ``train_policy.py`` export."""
-    state = payload["muscle_network"]
-    sizes = [state[f"layers.{i}.weight"].shape for i in range(len(state) // 2)]
-    network = MuscleCoordinationNetwork(sizes[0][1], sizes[-1][0], hidden=tuple(s[0] for s in sizes[:-1]))
-    network.load_state_dict(state)
-    return network.to(device).eval()
-
-
-def load_policy(payload: dict, path: str, num_obs: int, num_actions: int, device) -> ActorCritic:
-    """The policy (with its observation normaliser) of a ``train_policy.py`` export, checked against the env."""
-    if payload["num_obs"] != num_obs or payload["num_actions"] != num_actions:
-        raise ValueError(f"{path}: policy for {payload['num_obs']} observations / {payload['num_actions']} actions, "
-                         f"the environment has {num_obs} / {num_actions}")
-    actor_critic = ActorCritic(num_obs, num_actions, ActorCriticConfig(**{
-        k: tuple(v) if isinstance(v, list) else v for k, v in payload["policy_config"].items()}))
-    actor_critic.load_state_dict(payload["policy"], strict=False)
-    return actor_critic.to(device).eval()
 
 
 def rollout(env: GaitEnv, policy: ActorCritic, seconds: float, angle_dofs: dict[str, int]):

@@ -22,7 +22,7 @@ import warp as wp
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
 
-from gaitwarp.learn.checkpoint import save_checkpoint  # noqa: E402
+from gaitwarp.learn.policy_io import save_policy  # noqa: E402
 from gaitwarp.learn.muscle_net import MuscleCoordinationNetwork  # noqa: E402
 from gaitwarp.learn.muscle_training import MuscleNetworkTrainer, MuscleTrainingConfig  # noqa: E402
 from gaitwarp.learn.ppo import Trainer, TrainerConfig  # noqa: E402
@@ -60,17 +60,6 @@ class _MuscleUpdate:
 
     def __call__(self, trainer: Trainer, log: dict) -> None:
         log.update(self.muscle_trainer.train(self.generator))
-
-
-def export_policy(trainer: Trainer, network: MuscleCoordinationNetwork, env: GaitEnv, path: str) -> None:
-    """Writes the small inference file: policy (with its observation normaliser) and muscle network."""
-    policy = {k: v.detach().cpu() for k, v in trainer.actor_critic.state_dict().items() if not k.startswith("critic")}
-    save_checkpoint(path, {
-        "policy": policy, "policy_config": trainer.cfg.to_dict()["policy"],
-        "muscle_network": {k: v.detach().cpu() for k, v in network.state_dict().items()},
-        "num_obs": env.num_obs, "num_actions": env.num_actions, "iteration": trainer.iteration,
-        "env_config": vars(env.config),
-    })
 
 
 def main(argv=None):
@@ -116,7 +105,8 @@ def main(argv=None):
         print(f"resumed from {checkpoint} at iteration {trainer.iteration}", flush=True)
     trainer.learn(10 ** 9, time_budget_s=60.0 * args.minutes, log_path=os.path.join(args.run, "log.csv"),
                   checkpoint_path=checkpoint, checkpoint_every=25, progress=not args.no_progress)
-    export_policy(trainer, network, env, os.path.join(args.run, "policy.pt"))
+    save_policy(os.path.join(args.run, "policy.pt"), trainer.actor_critic, trainer.cfg.to_dict()["policy"], network,
+                env.num_obs, env.num_actions, iteration=trainer.iteration, env_config=vars(env.config))
     print(f"iteration {trainer.iteration}, {trainer.env_steps} env steps; wrote {checkpoint} and policy.pt", flush=True)
 
 

@@ -42,3 +42,21 @@ def test_demo_writes_plots_usd_and_report(tmp_path):
 def test_missing_trial_is_a_clear_error(tmp_path):
     with pytest.raises(SystemExit, match=r"trial '.*nope\.c3d': file not found"):
         cli.main(["import", str(tmp_path / "nope.c3d"), "--static", str(cli.SHIPPED_STATIC), "--out", str(tmp_path)])
+
+
+def test_simulate_walks_a_policy_file_and_writes_usd_and_activations(tmp_path):
+    """`simulate --policy` loads an exported policy (tiny random nets here) and records agent 0."""
+    from gaitwarp.learn.muscle_net import MuscleCoordinationNetwork
+    from gaitwarp.learn.policy_io import save_policy
+    from gaitwarp.learn.ppo import ActorCritic, ActorCriticConfig
+
+    cfg = ActorCriticConfig(actor_hidden=(16,), critic_hidden=(16,))
+    num_obs, num_actions = 23 * 15 + 2 + 50 + 279, 51
+    save_policy(str(tmp_path / "policy.pt"), ActorCritic(num_obs, num_actions, cfg),
+                {"actor_hidden": [16], "critic_hidden": [16]}, MuscleCoordinationNetwork(1230 + 50, 304, hidden=(16,)),
+                num_obs, num_actions)
+    cli.main(["simulate", "--agents", "2", "--seconds", "0.2", "--policy", str(tmp_path / "policy.pt"),
+              "--device", "cpu", "--out", str(tmp_path / "sim")])
+    stage = Usd.Stage.Open(str(tmp_path / "sim" / "agent0.usda"))
+    assert stage.GetEndTimeCode() > stage.GetStartTimeCode()
+    assert (tmp_path / "sim" / "activations.png").stat().st_size > 5_000
