@@ -71,23 +71,14 @@ def _trial_curves(spec, gait, side: str):
 
 
 def _reference_curves(spec, reference, stride: float, cadence: float, side: str):
-    """Sagittal angles [51] of the reference cycle of one leg from its heel strike, found as in the trial
-    import (Zeni et al. 2008: the heel is farthest ahead of the pelvis at heel strike)."""
+    """Sagittal angles [51] of the reference cycle of one leg, from its heel strike."""
     import torch
 
     from .gait.angles import CYCLE_POINTS, sagittal_angles
-    from .sim.reference_motion import body_transforms
 
-    samples = 200
-    phase = torch.arange(samples, dtype=torch.float32) / samples
-    q, _ = reference.pose(phase, torch.full((samples,), stride), torch.full((samples,), cadence))
-    q = q.numpy()
-    _, origin = body_transforms(spec, q)
-    ahead = origin[:, spec.body_index("Talus" + side), 2] - origin[:, 0, 2]
-    strike = int(np.argmax(ahead))
-    angles = sagittal_angles(spec, q, side)
-    order = (np.arange(CYCLE_POINTS) / (CYCLE_POINTS - 1) * samples + strike).astype(int) % samples
-    return {j: v[order] for j, v in angles.items()}
+    phase = reference.heel_strike_phase(spec, side) + torch.linspace(0.0, 1.0, CYCLE_POINTS)
+    q, _ = reference.pose(phase, torch.full((CYCLE_POINTS,), stride), torch.full((CYCLE_POINTS,), cadence))
+    return sagittal_angles(spec, q.numpy(), side)
 
 
 @subcommand("import", "read a C3D walking trial, fit the model, write the gait representation and plots")

@@ -37,8 +37,6 @@ from gaitwarp.sim.reference_motion import ReferenceMotion  # noqa: E402
 from gaitwarp.sim.usd_asset import load_usd_asset  # noqa: E402
 
 GRID = (0.75, 1.0, 1.25)
-RIGHT_HEEL_STRIKE_PHASE = 0.34
-"""Phase of the reference cycle at which the right heel strikes (by ankle speed; the cycle starts in left stance)."""
 
 
 def rollout(env: GaitEnv, policy: ActorCritic, seconds: float, angle_dofs: dict[str, int]):
@@ -104,9 +102,9 @@ def main(argv=None):
     # Joint angles of the healthy reference gait (stride = cadence = 1), binned by phase into 51 points.
     centre = (grid[:, 0] == 1.0) & (grid[:, 1] == 1.0)
     centre = (centre.cpu().numpy()) & ~fallen_h
-    # Phase 0 of the reference cycle is not a heel strike: the right heel strikes at RIGHT_HEEL_STRIKE_PHASE.
+    # Phase 0 of the reference cycle is not a heel strike: the clinical cycle starts at the right heel strike.
     report_angles, fractions = {}, {}
-    ph = (np.concatenate(phases) - RIGHT_HEEL_STRIKE_PHASE) % 1.0
+    ph = (np.concatenate(phases) - reference.heel_strike_phase(spec, "R")) % 1.0
     bins = np.clip((ph * 50).round().astype(int), 0, 50)
     for joint, (_, sign, _) in SAGITTAL.items():
         values = np.degrees(sign * np.concatenate([a[joint] for a in angles]))

@@ -446,3 +446,12 @@ def test_pose_in_the_simulator_stands_on_the_ground(ref, spec):
     w = matrix_to_rotvec(rot_p @ np.swapaxes(rot_m, -1, -2)) / (2 * dt)
     assert np.abs(body_qd[..., :3] - v).max() < 0.01 * np.abs(v).max()
     assert np.abs(body_qd[..., 3:] - w).max() < 0.01 * np.abs(w).max()
+
+
+def test_heel_strikes_are_half_a_cycle_apart(spec):
+    """Zeni heel strikes of the symmetric cycle: left and right half a cycle apart."""
+    from gaitwarp.sim.reference_motion import ReferenceMotion
+
+    reference = ReferenceMotion.from_bvh(spec)
+    left, right = reference.heel_strike_phase(spec, "L"), reference.heel_strike_phase(spec, "R")
+    assert abs(((left - right) % 1.0) - 0.5) < 0.02

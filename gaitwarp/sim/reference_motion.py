@@ -735,6 +735,17 @@ class ReferenceMotion:
         return cls(spec=spec, joint_q=samples, joint_qd=qd, stride_length=stride, cycle_duration_ref=T, report=report)
 
     # --- timing and speed --------------------------------------------------------------------------------
+    def heel_strike_phase(self, spec: MusculoskeletonSpec, side: str, samples: int = 200) -> float:
+        """Phase in [0, 1) at which the heel of one leg ("L" or "R") strikes the ground in the reference cycle,
+        by the method of Zeni et al. 2008 (the heel is farthest ahead of the pelvis at heel strike)."""
+        if side not in ("L", "R"):
+            raise ValueError(f"side must be 'L' or 'R', got {side!r}")
+        phase = torch.arange(samples, dtype=torch.float32) / samples
+        q, _ = self.pose(phase)
+        _, origin = body_transforms(spec, q.numpy())
+        ahead = origin[:, spec.body_index("Talus" + side), 2] - origin[:, 0, 2]
+        return float(np.argmax(ahead)) / samples
+
     def cycle_duration(self, cadence: float | torch.Tensor = 1.0) -> float | torch.Tensor:
         """Cycle duration [s] at a cadence ratio: T_ref / cadence."""
         return self.cycle_duration_ref / cadence
