@@ -470,7 +470,7 @@ def test_random_conditions_give_box_inertias_and_own_rest_lengths(spec, sim4, la
 
 # --- 4. torsion -----------------------------------------------------------------------------------------
 def test_torsion_rotates_femur_about_hip_knee_line(spec, sim4, layout):
-    msm, sim = sim4.msm, sim4
+    sim = sim4
     legs = {}
     for side in "RL":
         names = [f"{n}{side}" for n in ("Femur", "Tibia", "Talus", "FootPinky", "FootThumb")]
@@ -541,8 +541,8 @@ def test_torsion_rotates_femur_about_hip_knee_line(spec, sim4, layout):
 
 
 def test_torsion_keeps_knee_centre_of_scaled_femur(spec, sim4, layout):
-    msm, sim = sim4.msm, sim4
-    femur, tibia, pelvis = spec.body_index("FemurR"), spec.body_index("TibiaR"), spec.body_index("Pelvis")
+    sim = sim4
+    tibia, pelvis = spec.body_index("TibiaR"), spec.body_index("Pelvis")
     c = Conditions.healthy(layout, AGENTS)
     scale_col, torsion_col = layout.skeleton_names.index("FemurR"), layout.torsion_names.index("FemurR")
     c.skeleton[:, scale_col] = float(layout.lower["skeleton"][scale_col])  # 0.9 for both agents
