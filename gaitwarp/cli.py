@@ -297,7 +297,7 @@ for _name, _file, _help in (("bench", "bench_sim", "benchmark the substep (scrip
                             ("train", "train_policy", "train the walking policy (scripts/train_policy.py)"),
                             ("evaluate", "eval_policy", "evaluate a trained policy (scripts/eval_policy.py)")):
     _fn = _script(_file)
-    _fn.configure = lambda p: p.add_argument("rest", nargs=argparse.REMAINDER, help="options of the script")
+    _fn.passes_options_through = True
     subcommand(_name, _help)(_fn)
 
 
@@ -308,10 +308,16 @@ def main(argv=None) -> None:
     parser = argparse.ArgumentParser(prog="gaitwarp", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True)
     for name, (help_text, fn) in _SUBCOMMANDS.items():
-        p = sub.add_parser(name, help=help_text, description=help_text)
+        # Script commands leave --help to the script, which lists its own options.
+        p = sub.add_parser(name, help=help_text, description=help_text,
+                           add_help=not getattr(fn, "passes_options_through", False))
         getattr(fn, "configure", lambda _: None)(p)
         p.set_defaults(run=fn)
-    args = parser.parse_args(argv)
+    args, rest = parser.parse_known_args(argv)
+    if getattr(args.run, "passes_options_through", False):
+        args.rest = rest  # everything after the subcommand goes to the script
+    elif rest:
+        parser.error(f"unrecognized arguments: {' '.join(rest)}")
     args.run(args)
 
 

@@ -60,3 +60,32 @@ def test_simulate_walks_a_policy_file_and_writes_usd_and_activations(tmp_path):
     stage = Usd.Stage.Open(str(tmp_path / "sim" / "agent0.usda"))
     assert stage.GetEndTimeCode() > stage.GetStartTimeCode()
     assert (tmp_path / "sim" / "activations.png").stat().st_size > 5_000
+
+
+def test_export_usd_of_the_reference_walk_and_of_a_trial(tmp_path):
+    cli.main(["export-usd", "--reference", "--stride", "1.1", "--cadence", "0.9", "--cycles", "1",
+              "--out", str(tmp_path / "ref.usda")])
+    cli.main(["export-usd", "--c3d", str(cli.SHIPPED_TRIAL), "--static", str(cli.SHIPPED_STATIC),
+              "--out", str(tmp_path / "trial.usdc")])
+    for name in ("ref.usda", "trial.usdc"):
+        stage = Usd.Stage.Open(str(tmp_path / name))
+        assert any(p.IsA(UsdSkel.Animation) for p in stage.Traverse()), name
+    with pytest.raises(SystemExit, match="give --c3d and --static, or --reference"):
+        cli.main(["export-usd", "--out", str(tmp_path / "x.usda")])
+
+
+def test_train_then_evaluate_from_the_command_line(tmp_path):
+    """The ML engineer's path: a (tiny) training chunk, resumed once, then the evaluation report."""
+    run = tmp_path / "run"
+    args = ["train", "--device", "cpu", "--envs", "2", "--minutes", "0.02", "--steps-per-env", "2",
+            "--muscle-buffer", "100", "--run", str(run), "--no-progress"]
+    cli.main(args)
+    first = (run / "log.csv").read_text().count("\n")
+    cli.main(args)  # resumes from the checkpoint and appends
+    assert (run / "log.csv").read_text().count("\n") > first
+    cli.main(["evaluate", "--policy", str(run / "policy.pt"), "--device", "cpu", "--agents", "1", "--seconds", "0.2",
+              "--out", str(tmp_path / "reports")])
+    report = json.loads((tmp_path / "reports" / "policy_eval.json").read_text())
+    for key in ("healthy_fall_rate", "full_range_fall_rate", "speed_rel_error", "normative_band_fraction", "checkpoint"):
+        assert key in report
+    assert set(report["normative_band_fraction"]) == {"hip", "knee", "ankle", "mean"}
