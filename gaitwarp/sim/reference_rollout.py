@@ -36,8 +36,13 @@ def uniform_conditions(layout: ConditionLayout, count: int, generator: torch.Gen
 
 
 def reference_rollout(spec: MusculoskeletonSpec, device: str, *, agents: int = ROLLOUT_AGENTS,
-                      substeps: int = ROLLOUT_SUBSTEPS, seed: int = 0) -> dict[str, np.ndarray]:
-    """Runs the seeded rollout on ``device``; returns host arrays (root trajectory, final state and muscles)."""
+                      substeps: int = ROLLOUT_SUBSTEPS, seed: int = 0, root_height_perturbation: float = 0.0
+                      ) -> dict[str, np.ndarray]:
+    """Runs the seeded rollout on ``device``; returns host arrays (root trajectory, final state and muscles).
+
+    ``root_height_perturbation`` [m] raises every agent's start by that much: a way to measure how fast the
+    dynamics amplify a rounding-size difference (the yardstick for comparing devices).
+    """
     generator = torch.Generator().manual_seed(seed)
     layout = ConditionLayout.from_spec(spec)
     conditions = uniform_conditions(layout, agents, generator)
@@ -48,6 +53,10 @@ def reference_rollout(spec: MusculoskeletonSpec, device: str, *, agents: int = R
     controller = MuscleNetworkController(sim, network)
     targets = 0.1 * (2.0 * torch.rand(tuple(controller.target_q.shape), generator=generator) - 1.0)
     wp.to_torch(controller.target_q).copy_(targets)
+    if root_height_perturbation:
+        q = sim.torch("joint_q").clone()
+        q[:, 1] += root_height_perturbation
+        sim.reset(None, joint_q=q)
     root = []
     for _ in range(substeps):
         sim.step(controller=controller)
