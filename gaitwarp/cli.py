@@ -160,7 +160,7 @@ def cmd_simulate(args) -> None:
     conditions = ConditionSampler(layout).sample(args.agents, torch.Generator().manual_seed(args.seed))
     os.makedirs(args.out, exist_ok=True)
     if args.policy:
-        sim, recorder, activations, phases = _walk(spec, layout, args, conditions)
+        sim, recorder, activations, phases, joint_q, reference = _walk(spec, layout, args, conditions)
     else:
         from .sim.builder import build_model
         from .sim.simulator import Simulator
@@ -176,6 +176,7 @@ def cmd_simulate(args) -> None:
     write_gait_usd(path, spec, [recorder.recording(fps=30.0, name="agent0")])
     if activations is not None:
         _plot_activations(spec, np.array(activations), np.array(phases), os.path.join(args.out, "activations.png"))
+        _plot_simulated_angles(spec, reference, np.array(joint_q), np.array(phases), os.path.join(args.out, "joint_angles.png"))
     pelvis = sim.torch("body_q")[:, 0, 1]
     print(f"{args.agents} agents, {args.seconds} s: pelvis height {float(pelvis.min()):.3f}-{float(pelvis.max()):.3f} m, "
           f"diverged {sim.diverged_agents().numel()}; wrote {args.out}")
@@ -208,14 +209,28 @@ def _walk(spec, layout, args, conditions):
     policy = load_policy(payload, args.policy, env.num_obs, env.num_actions, torch_device)
     recorder = GaitRecorder(env.sim, 0)
     obs = env.reset()
-    activations, phases = [], []
+    activations, phases, joint_q = [], [], []
     with torch.no_grad():
         for _ in tqdm(range(int(round(args.seconds / env.control_dt))), desc="simulate (walking)", unit="step"):
             obs, _, _, _ = env.step(policy.act_inference(obs))
             recorder.capture()
             activations.append(env.sim.torch("activation")[0].cpu().numpy())
+            joint_q.append(env.sim.torch("joint_q")[0].cpu().numpy())
             phases.append(float(env.phase[0]) % 1.0)
-    return env.sim, recorder, activations, phases
+    return env.sim, recorder, activations, phases, joint_q, env.reference
+
+
+def _plot_simulated_angles(spec, reference, joint_q: np.ndarray, phases: np.ndarray, path: str) -> None:
+    """PNG: agent 0's right-leg sagittal angles over the gait cycle (from its heel strike) against the band."""
+    from .gait.angles import CYCLE_POINTS, plot_sagittal, sagittal_angles
+
+    cycle = (phases - reference.heel_strike_phase(spec, "R")) % 1.0
+    bins = np.clip(np.round(cycle * (CYCLE_POINTS - 1)).astype(int), 0, CYCLE_POINTS - 1)
+    curves = {}
+    for joint, values in sagittal_angles(spec, joint_q, "R").items():
+        curves[joint] = np.array([values[bins == i].mean() if np.any(bins == i) else np.nan
+                                  for i in range(CYCLE_POINTS)])
+    plot_sagittal({"simulated agent 0 (right leg)": curves}, path, title="gaitwarp simulate")
 
 
 def _plot_activations(spec, activations: np.ndarray, phases: np.ndarray, path: str) -> None:

@@ -60,6 +60,7 @@ def test_simulate_walks_a_policy_file_and_writes_usd_and_activations(tmp_path):
     stage = Usd.Stage.Open(str(tmp_path / "sim" / "agent0.usda"))
     assert stage.GetEndTimeCode() > stage.GetStartTimeCode()
     assert (tmp_path / "sim" / "activations.png").stat().st_size > 5_000
+    assert (tmp_path / "sim" / "joint_angles.png").stat().st_size > 5_000
 
 
 def test_export_usd_of_the_reference_walk_and_of_a_trial(tmp_path):
