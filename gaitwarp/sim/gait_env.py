@@ -271,15 +271,16 @@ class GaitEnv(VecEnv):
         blend = self.control_dt / cfg.velocity_window
         self.average_velocity = (1.0 - blend) * self.average_velocity + blend * forward
         terms = self.reward_terms()
-        reward = terms["head"] * terms["velocity"] * terms["step"] * terms["metabolic"]
+        fallen = self.fallen()
+        # A fall earns nothing: the product of the terms on a falling body would still reward its last pose.
+        reward = torch.where(fallen, torch.zeros_like(fallen, dtype=torch.float32),
+                             terms["head"] * terms["velocity"] * terms["step"] * terms["metabolic"])
         self.episode_step += 1
         self.episode_return += reward
-        fallen = self.fallen()
         time_out = (self.episode_step >= cfg.horizon) & ~fallen
         done = fallen | time_out
         extras = {"time_outs": time_out, "reward_terms": terms,
                   "episode": {"return": self.episode_return.clone(), "length": self.episode_step.clone(), "done": done}}
-        reward = torch.where(fallen, torch.zeros_like(reward), reward)
         self._ended_since_round |= done
         self._restart(done)
         self._control_steps += 1
