@@ -102,6 +102,10 @@ class GaitEnv(VecEnv):
         self.control_dt = self.config.substeps * self.sim.config.dt
         self._head = spec.body_index(HEAD_BODY)
         self._feet = torch.tensor([spec.body_index(n) for n in FOOT_BODIES], device=self.device)
+        # Constant vectors made once: a torch.tensor(list) per step would be a host-to-device copy per step.
+        self._forward = torch.tensor([0.0, 0.0, 1.0], device=self.device).expand(num_envs, 3)
+        self._up = torch.tensor([0.0, 1.0, 0.0], device=self.device).expand(num_envs, 3)
+        self._horizontal = torch.tensor([1.0, 0.0, 1.0], device=self.device)
         lo = {f: torch.as_tensor(self.msm.condition_layout.lower[f], dtype=torch.float32, device=self.device)
               for f in self.msm.condition_layout.lower}
         hi = {f: torch.as_tensor(self.msm.condition_layout.upper[f], dtype=torch.float32, device=self.device)
@@ -152,7 +156,7 @@ class GaitEnv(VecEnv):
     def _heading(self, body_q):
         """Pelvis heading (rotation about +y) as the (cos, sin) of its yaw, [A, 2]."""
         q = body_q[:, 0, 3:7]
-        forward = _quat_rotate(q, torch.tensor([0.0, 0.0, 1.0], device=q.device).expand(q.shape[0], 3))
+        forward = _quat_rotate(q, self._forward)
         yaw = torch.atan2(forward[:, 0], forward[:, 2])
         return torch.cos(yaw), torch.sin(yaw)
 
@@ -165,7 +169,7 @@ class GaitEnv(VecEnv):
     def _observation(self) -> torch.Tensor:
         body_q, body_qd = self.sim.torch("body_q"), self.sim.torch("body_qd")
         cos, sin = self._heading(body_q)
-        root = body_q[:, :1, :3] * torch.tensor([1.0, 0.0, 1.0], device=self.device)
+        root = body_q[:, :1, :3] * self._horizontal
         position = self._to_heading_frame(body_q[:, :, :3] - root, cos, sin)
         rot = _quat_to_matrix(body_q[:, :, 3:7])  # [A, B, 3, 3]
         rot = self._to_heading_frame(rot.transpose(-1, -2), cos, sin).transpose(-1, -2)
@@ -190,7 +194,7 @@ class GaitEnv(VecEnv):
         body_q, body_qd = self.sim.torch("body_q"), self.sim.torch("body_qd")
         head_velocity = body_qd[:, self._head, :3]
         acceleration = (head_velocity - self._head_velocity) / self.control_dt
-        up = _quat_rotate(body_q[:, self._head, 3:7], torch.tensor([0.0, 1.0, 0.0], device=self.device).expand(self.num_envs, 3))
+        up = _quat_rotate(body_q[:, self._head, 3:7], self._up)
         tilt = torch.acos(torch.clamp(up[:, 1], -1.0, 1.0))
         r_head = torch.exp(-cfg.head_acceleration_weight * acceleration.pow(2).sum(1)
                            - cfg.head_orientation_weight * tilt.pow(2))
