@@ -121,3 +121,14 @@ def test_ppo_runs_end_to_end_on_the_gait_env(spec, reference, tmp_path):
     assert len(logs) == 2 and math.isfinite(logs[-1]["loss/value"])
     assert (tmp_path / "ckpt.pt").exists() and (tmp_path / "log.csv").read_text().count("\n") == 3
     assert wp.get_device(env.sim.device).is_cpu
+
+
+def test_reconditioned_agents_are_reported_as_truncated(spec, reference):
+    """An agent given a new anatomy in a round loses its running episode: the step reports it done (time-out)."""
+    env = _env(spec, reference, recondition_interval=1)
+    env.reset()
+    env._ended_since_round[1] = True  # agent 1 ended earlier in this round
+    _, _, done, extras = env.step(torch.zeros(3, env.num_actions))
+    assert bool(done[1]) and bool(extras["time_outs"][1])
+    assert not bool(done[0]) and not bool(done[2])
+    assert int(env.episode_step[1]) == 0

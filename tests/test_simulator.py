@@ -153,3 +153,15 @@ def test_runs_on_the_device_it_was_built_for(sim4):
     assert str(sim4.device) == "cpu"
     assert sim4.torch("body_q").device.type == "cpu"
     assert wp.get_device(sim4.state.body_q.device).is_cpu
+
+
+def test_reset_accepts_numpy_bool_masks(spec):
+    import numpy as np
+
+    sim = Simulator(build_model(spec, 3, device="cpu"))
+    sim.torch("joint_qd")[:] = 0.5
+    sim.reset(np.array([False, True, False]))
+    qd = sim.torch("joint_qd")
+    assert float(qd[1].abs().max()) == 0.0 and float(qd[0].min()) == 0.5 and float(qd[2].min()) == 0.5
+    with pytest.raises(ValueError, match=r"agent mask has shape \(2,\), expected \(3,\)"):
+        sim.reset(torch.tensor([True, False]))

@@ -100,12 +100,10 @@ class MuscleNetworkTrainer:
         return {"muscle_loss": float(total / steps), "muscle_torque_rms_Nm": float(rms / steps) * NETWORK_INPUT_SCALE}
 
     def state_dict(self) -> dict:
-        return {"network": self.network.state_dict(), "optimizer": self.optimizer.state_dict(),
-                "buffer": self.buffer[:self.size].clone(), "next": self._next}
+        """Network and optimizer. The tuple buffer (up to a GB) is left out: after a resume it refills from
+        the next rollouts."""
+        return {"network": self.network.state_dict(), "optimizer": self.optimizer.state_dict()}
 
     def load_state_dict(self, state: dict) -> None:
         self.network.load_state_dict(state["network"])
         self.optimizer.load_state_dict(state["optimizer"])
-        n = state["buffer"].shape[0]
-        self.buffer[:n] = state["buffer"].to(self.buffer.device)
-        self.size, self._next = n, state["next"]

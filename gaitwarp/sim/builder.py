@@ -201,7 +201,10 @@ class MusculoskeletalModel:
         if agents is None:
             ids = torch.arange(self.agent_count, dtype=torch.int32, device=torch_device)
         else:
-            ids = torch.as_tensor(agents, device=torch_device).to(torch.int32)
+            ids = torch.as_tensor(np.asarray(agents) if not torch.is_tensor(agents) else agents, device=torch_device)
+            if ids.dtype == torch.bool:
+                ids = torch.nonzero(ids).flatten()
+            ids = ids.to(torch.int32)
             if ids.numel() and (int(ids.min()) < 0 or int(ids.max()) >= self.agent_count):
                 raise ValueError(f"agent ids must be in [0, {self.agent_count - 1}]")
         if ids.numel() != conditions.agent_count:

@@ -283,26 +283,29 @@ class GaitEnv(VecEnv):
         self.episode_return += reward
         time_out = (self.episode_step >= cfg.horizon) & ~fallen
         done = fallen | time_out
-        extras = {"time_outs": time_out, "reward_terms": terms,
-                  "episode": {"return": self.episode_return.clone(), "length": self.episode_step.clone(), "done": done}}
         self._ended_since_round |= done
         self._restart(done)
         self._control_steps += 1
         if self._control_steps % cfg.recondition_interval == 0:
-            self._recondition_ended()
+            # Agents re-conditioned now also lose the episode they started after their last end: a truncation.
+            reconditioned = self._recondition_ended()
+            time_out = time_out | (reconditioned & ~done)
+            done = done | reconditioned
+        extras = {"time_outs": time_out, "reward_terms": terms}
         return self._observation(), reward, done, extras
 
-    def _recondition_ended(self) -> None:
-        """Gives the agents that ended since the last round new conditions, and restarts them."""
-        ids = torch.nonzero(self._ended_since_round).flatten()
+    def _recondition_ended(self) -> torch.Tensor:
+        """Gives the agents that ended since the last round new conditions and restarts them; returns their
+        mask [A] (one host synchronisation: the number of agents to re-condition)."""
+        mask = self._ended_since_round.clone()
         self._ended_since_round.zero_()
+        ids = torch.nonzero(mask).flatten()
         if ids.numel() == 0:
-            return
+            return mask
         conditions = self.sampler.sample(ids.numel(), self.generator, level=self.curriculum_level)
         self.sim.set_conditions(conditions.to(self.device), ids)
-        mask = torch.zeros(self.num_envs, dtype=torch.bool, device=self.device)
-        mask[ids] = True
         self._restart(mask)
+        return mask
 
 
 def _quat_rotate(q: torch.Tensor, v: torch.Tensor) -> torch.Tensor:

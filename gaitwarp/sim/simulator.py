@@ -14,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 
 import newton
+import numpy as np
 import torch
 import warp as wp
 
@@ -118,11 +119,15 @@ class Simulator:
         torch_device = wp.device_to_torch(self.device)
         if agents is None:
             mask = torch.ones(A, dtype=torch.bool, device=torch_device)
-        elif torch.is_tensor(agents) and agents.dtype == torch.bool:
-            mask = agents.to(torch_device)
         else:
-            mask = torch.zeros(A, dtype=torch.bool, device=torch_device)
-            mask[torch.as_tensor(agents, device=torch_device).long()] = True
+            agents = torch.as_tensor(np.asarray(agents) if not torch.is_tensor(agents) else agents, device=torch_device)
+            if agents.dtype == torch.bool:
+                if agents.shape != (A,):
+                    raise ValueError(f"agent mask has shape {tuple(agents.shape)}, expected ({A},)")
+                mask = agents
+            else:
+                mask = torch.zeros(A, dtype=torch.bool, device=torch_device)
+                mask[agents.long()] = True
         rows = mask[:, None]
         q, qd = self.torch("joint_q"), self.torch("joint_qd")
         new_q = wp.to_torch(self.model.joint_q).view(A, -1) if joint_q is None else joint_q
@@ -227,7 +232,8 @@ class Simulator:
     def capture(self, substeps: int, **step_kwargs):
         """Captures ``substeps`` calls of :meth:`step` in a CUDA graph; replay with ``wp.capture_launch``.
 
-        Kernels are compiled by one eager step first (capture cannot load modules).
+        Kernels are compiled by one eager step first (capture cannot load modules): that step advances the
+        simulation by one substep.
         """
         self.step(**step_kwargs)
         with wp.ScopedCapture(device=self.device) as capture:
