@@ -1,0 +1,21 @@
+#!/usr/bin/env bash
+# The standard GPU runs, one per device call (each call is limited to 10 minutes), once the Warp/Newton parts
+# are unpacked (../shared/gpu/README.md; usd-core travels as a wheel in .whl/):
+#   bash .gpu/p2/unpack.sh && python3 -m pip install -q --no-index --no-deps --target /tmp/site .whl/*.whl \
+#     && bash scripts/gpu_battery.sh check
+#   bash scripts/gpu_battery.sh recondition | bench | train [minutes]        (later calls, machine still warm)
+# Results land under $OUT (or out/gpu). The first run on a fresh machine also compiles the kernels (~2 min).
+set -u
+out=${OUT:-out/gpu}
+mkdir -p "$out"
+export PYTHONPATH=$PWD:/tmp/site MUJOCO_GL=egl PYTHONUNBUFFERED=1
+step=${1:?usage: gpu_battery.sh check|recondition|bench|train [minutes]}
+case "$step" in
+  check) python3 scripts/check_devices.py --device cuda:0 --out "$out" ;;
+  recondition) python3 scripts/profile_recondition.py --device cuda:0 --agents 8192 --count 4096 --reps 3 ;;
+  bench) python3 scripts/bench_sim.py --device cuda:0 --agents 1024 4096 8192 16384 --reps 10 --peer --check --out "$out" ;;
+  train)
+    python3 scripts/train_policy.py --device cuda:0 --envs 4096 --minutes "${2:-6}" --run "$out/run" --no-progress
+    rm -f "$out/run/checkpoint.pt" ;;  # too large to come back; policy.pt and log.csv do
+  *) echo "unknown step $step (check|recondition|bench|train)"; exit 2 ;;
+esac 2>&1 | grep -v '^Module '
