@@ -5,6 +5,9 @@
 #     && bash scripts/gpu_battery.sh check
 #   bash scripts/gpu_battery.sh recondition | bench | train [minutes]        (later calls, machine still warm)
 # Results land under $OUT (or out/gpu). The first run on a fresh machine also compiles the kernels (~2 min).
+# Training resumes across machines: the checkpoint comes back split into 15 MB parts (run/ckpt.part.*, as
+# device results are at most 16 MB a file); copy them into runs/gait/ here and name that folder in the next
+# call's carry, and the train step joins them before resuming.
 set -u
 out=${OUT:-out/gpu}
 mkdir -p "$out"
@@ -15,7 +18,12 @@ case "$step" in
   recondition) python3 scripts/profile_recondition.py --device cuda:0 --agents 8192 --count 4096 --reps 3 ;;
   bench) python3 scripts/bench_sim.py --device cuda:0 --agents 1024 4096 8192 16384 --reps 10 --peer --check --out "$out" ;;
   train)
+    mkdir -p "$out/run"
+    if ls runs/gait/ckpt.part.* >/dev/null 2>&1; then
+      cat runs/gait/ckpt.part.* > "$out/run/checkpoint.pt"
+      cp runs/gait/log.csv "$out/run/" 2>/dev/null || true
+    fi
     python3 scripts/train_policy.py --device cuda:0 --envs 4096 --minutes "${2:-6}" --run "$out/run" --no-progress
-    rm -f "$out/run/checkpoint.pt" ;;  # too large to come back; policy.pt and log.csv do
+    split -b 15m "$out/run/checkpoint.pt" "$out/run/ckpt.part." && rm -f "$out/run/checkpoint.pt" ;;
   *) echo "unknown step $step (check|recondition|bench|train)"; exit 2 ;;
 esac 2>&1 | grep -v '^Module '
