@@ -13,7 +13,8 @@ import warp as wp
 from gaitwarp.gait import (POSE_SIZE, C3DFileError, MarkerIK, SkeletonKinematics, calibrate_skeleton, cut_cycles,
                           detect_gait_events, encode_gait, harrington_hjc, import_trial, interpolate_joint_q,
                           plug_in_gait_marker_set, pose_layout, read_c3d, sacrum_trajectory)
-from gaitwarp.sim.reference_motion import ReferenceMotion, body_transforms, coordinate_layout, matrix_to_quat
+from gaitwarp.sim.reference_motion import ReferenceMotion, body_transforms, coordinate_layout
+from gaitwarp.sim.rotations import matrix_to_quat
 from gaitwarp.sim.spec import JointType
 
 GAIT = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "gait"

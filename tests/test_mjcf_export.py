@@ -13,7 +13,8 @@ import torch
 from gaitwarp.kernels import hill
 from gaitwarp.sim import mjcf_export
 from gaitwarp.sim.builder import build_model
-from gaitwarp.sim.muscle_layout import compute_anchors, quat_to_matrix
+from gaitwarp.sim.muscle_layout import compute_anchors
+from gaitwarp.sim.rotations import quat_to_matrix
 from gaitwarp.sim.simulator import Simulator
 from gaitwarp.sim.spec import JointType
 

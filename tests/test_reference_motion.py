@@ -12,7 +12,7 @@ import torch
 from gaitwarp.sim.builder import build_model
 from gaitwarp.sim.bvh import axis_rotation, read_bvh
 from gaitwarp.sim.conditions import ConditionLayout, Conditions
-from gaitwarp.sim.muscle_layout import quat_to_matrix
+from gaitwarp.sim.rotations import quat_to_matrix
 from gaitwarp.sim.reference_motion import (TOE_BVH, ReferenceMotion, body_transforms, coordinate_layout,
                                            euler_xyz_to_matrix, foot_corners, leg_scale, matrix_to_euler_xyz,
                                            matrix_to_quat, matrix_to_rotvec, mirror_body_map, mirror_joint_q,

@@ -3,8 +3,9 @@
 import numpy as np
 import pytest
 
-from gaitwarp.sim.source_xml import ModelFileError, orthonormalize, quat_from_matrix, read_source_model
-from gaitwarp.sim.muscle_layout import BLEND_RADIUS, compute_anchors, quat_to_matrix
+from gaitwarp.sim.muscle_layout import BLEND_RADIUS, compute_anchors
+from gaitwarp.sim.rotations import matrix_to_quat, quat_to_matrix
+from gaitwarp.sim.source_xml import ModelFileError, orthonormalize, read_source_model
 
 from .conftest import SHARED_MODEL
 
@@ -41,11 +42,11 @@ def test_body_rotations_are_orthonormalized(source_spec):
     # The polar factor is the nearest rotation: FemurR's file matrix has a -0.21 entry that is not orthonormal.
     raw = np.array([0.9998, -0.0174, -0.0024, -0.0175, -0.9997, -0.0172, -0.21, 0.0172, -0.9998]).reshape(3, 3)
     rot = orthonormalize(raw)
-    np.testing.assert_allclose(quat_to_matrix(quat_from_matrix(rot)), rot, atol=1e-12)
+    np.testing.assert_allclose(quat_to_matrix(matrix_to_quat(rot)), rot, atol=1e-12)
     for q in np.random.default_rng(0).normal(size=(20, 4)):
         q /= np.linalg.norm(q)
         q = q if q[3] >= 0 else -q
-        np.testing.assert_allclose(quat_from_matrix(quat_to_matrix(q)), q, atol=1e-12)
+        np.testing.assert_allclose(matrix_to_quat(quat_to_matrix(q)), q, atol=1e-12)
 
 
 def test_anchor_blending_rule(source_spec):

@@ -16,7 +16,7 @@ from gaitwarp.export import GaitRecorder, GaitRecording, write_gait_usd
 from gaitwarp.export.usd_animation import (MUSCLE_COLOR_ACTIVE, MUSCLE_COLOR_REST, MUSCLE_COLOR_UNKNOWN,
                                            anchored_waypoints, joint_paths, local_transforms)
 from gaitwarp.sim.builder import build_model
-from gaitwarp.sim.muscle_layout import quat_to_matrix
+from gaitwarp.sim.rotations import quat_to_matrix
 from gaitwarp.sim.simulator import Simulator
 
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdSkel  # noqa: E402

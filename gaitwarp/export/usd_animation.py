@@ -66,7 +66,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from ..sim.muscle_layout import compute_anchors, quat_to_matrix
+from ..sim.muscle_layout import compute_anchors
+from ..sim.rotations import matrix_to_quat, quat_conj, quat_mul, quat_rotate, quat_to_matrix
 from ..sim.spec import MusculoskeletonSpec
 from ..sim.usd_asset import export_layer_atomically
 
@@ -137,7 +138,7 @@ class GaitRecording:
         Returns:
             The recording; its waypoints are left to the reference anchors (``waypoint_world = None``).
         """
-        from ..sim.reference_motion import body_transforms, matrix_to_quat
+        from ..sim.reference_motion import body_transforms
 
         joint_q = np.asarray(joint_q, dtype=np.float64)
         if joint_q.ndim != 2:
@@ -250,25 +251,6 @@ class GaitRecorder:
 # ---------------------------------------------------------------------------------------------------------------
 
 
-def _quat_conj(q: np.ndarray) -> np.ndarray:
-    return q * np.array([-1.0, -1.0, -1.0, 1.0])
-
-
-def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    av, aw = a[..., :3], a[..., 3:]
-    bv, bw = b[..., :3], b[..., 3:]
-    # (a_v, a_w)(b_v, b_w) = (a_w b_v + b_w a_v + a_v x b_v, a_w b_w - a_v . b_v)
-    return np.concatenate([aw * bv + bw * av + np.cross(av, bv),
-                           aw * bw - np.sum(av * bv, axis=-1, keepdims=True)], axis=-1)
-
-
-def _quat_rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
-    qv, qw = q[..., :3], q[..., 3:]
-    # v' = v + 2 w (q_v x v) + 2 q_v x (q_v x v)
-    t = 2.0 * np.cross(qv, v)
-    return v + qw * t + np.cross(qv, t)
-
-
 def _row_matrices(pos: np.ndarray, quat: np.ndarray) -> np.ndarray:
     """USD (row-vector) 4x4 matrices of rigid transforms, [..., 4, 4], float64: p' = p R^T + t."""
     out = np.zeros(pos.shape[:-1] + (4, 4))
@@ -292,10 +274,10 @@ def local_transforms(spec: MusculoskeletonSpec, body_q: np.ndarray) -> tuple[np.
     quat = body_q[..., 3:] / np.linalg.norm(body_q[..., 3:], axis=-1, keepdims=True)
     parent = np.asarray(spec.body_parent)
     has_parent = (parent >= 0)[:, None]
-    parent_conj = _quat_conj(quat[..., np.maximum(parent, 0), :])
+    parent_conj = quat_conj(quat[..., np.maximum(parent, 0), :])
     # X_local = X_parent^-1 X_child: q_p* q_c, and the child origin seen from the parent: q_p* (p_c - p_p).
-    local_quat = np.where(has_parent, _quat_mul(parent_conj, quat), quat)
-    local_pos = np.where(has_parent, _quat_rotate(parent_conj, pos - pos[..., np.maximum(parent, 0), :]), pos)
+    local_quat = np.where(has_parent, quat_mul(parent_conj, quat), quat)
+    local_pos = np.where(has_parent, quat_rotate(parent_conj, pos - pos[..., np.maximum(parent, 0), :]), pos)
     return local_pos, local_quat
 
 

@@ -32,8 +32,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 import torch
 
-from ..sim.muscle_layout import quat_to_matrix
-from ..sim.reference_motion import coordinate_layout, matrix_to_quat, matrix_to_rotvec
+from ..sim.reference_motion import coordinate_layout, matrix_to_rotvec
+from ..sim.rotations import matrix_to_quat, quat_to_matrix
 from ..sim.spec import JOINT_DOF_COUNT, JointType, MusculoskeletonSpec
 
 if TYPE_CHECKING:

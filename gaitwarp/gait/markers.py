@@ -69,7 +69,7 @@ import dataclasses
 
 import numpy as np
 
-from ..sim.muscle_layout import quat_to_matrix
+from ..sim.rotations import quat_to_matrix
 from ..sim.spec import MusculoskeletonSpec
 from .c3d_trial import MarkerTrial
 from .marker_ik import LEG_BODIES, MarkerIK, SkeletonKinematics, body_scale_vectors

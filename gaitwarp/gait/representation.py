@@ -38,7 +38,7 @@ import warnings
 
 import numpy as np
 
-from ..sim.muscle_layout import quat_to_matrix
+from ..sim.rotations import quat_to_matrix
 from ..sim.reference_motion import ReferenceMotion, coordinate_layout, joint_rotations
 from ..sim.spec import JointType, MusculoskeletonSpec
 from .c3d_trial import MarkerTrial, read_c3d

@@ -18,7 +18,8 @@ import warp as wp
 from ..kernels import conditioning as kc
 from ..kernels import muscle_path as kp
 from .conditions import ConditionLayout, Conditions
-from .muscle_layout import MomentArmLayout, MuscleAnchors, body_ancestor_masks, compute_anchors, compute_moment_arm_layout, quat_to_matrix
+from .muscle_layout import MomentArmLayout, MuscleAnchors, body_ancestor_masks, compute_anchors, compute_moment_arm_layout
+from .rotations import quat_to_matrix
 from .spec import JointType, MusculoskeletonSpec
 
 CONDITION_MODEL_FLAGS = (newton.ModelFlags.BODY_INERTIAL_PROPERTIES | newton.ModelFlags.JOINT_PROPERTIES

@@ -83,7 +83,8 @@ import numpy as np
 
 from ..kernels import hill
 from .builder import FOOT_FRICTION, GROUND_CLEARANCE, JOINT_ARMATURE
-from .muscle_layout import compute_anchors, quat_to_matrix
+from .muscle_layout import compute_anchors
+from .rotations import quat_mul, quat_to_matrix
 from .spec import JointType, MusculoskeletonSpec
 
 TIMESTEP = 1.0 / 480.0
@@ -140,16 +141,6 @@ def _newton_limit_solref(ke: float, kd: float, invweight0: float, dmax: float) -
 def _f(*values) -> str:
     """Space-separated floats with 12 significant digits (relative error < 1e-12, far below float32)."""
     return " ".join(f"{float(v):.12g}" for v in values)
-
-
-def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product of quaternions (x, y, z, w)."""
-    ax, ay, az, aw = a
-    bx, by, bz, bw = b
-    return np.array([aw * bx + ax * bw + ay * bz - az * by,
-                     aw * by - ax * bz + ay * bw + az * bx,
-                     aw * bz + ax * by - ay * bx + az * bw,
-                     aw * bw - ax * bx - ay * by - az * bz])
 
 
 def _wxyz(q: np.ndarray) -> np.ndarray:
@@ -248,7 +239,7 @@ def spec_to_mjcf(spec: MusculoskeletonSpec, *, ground_clearance: float = GROUND_
             parent_el = world
         else:
             p_rel = rot[parent].T @ (pos[b] - pos[parent])
-            q_rel = _quat_mul(quat[parent] * np.array([-1.0, -1.0, -1.0, 1.0]), quat[b])
+            q_rel = quat_mul(quat[parent] * np.array([-1.0, -1.0, -1.0, 1.0]), quat[b])
             parent_el = elements[parent]
         q_rel = q_rel / np.linalg.norm(q_rel)
         body = ET.SubElement(parent_el, "body", name=spec.body_name[b], pos=_f(*p_rel), quat=_f(*_wxyz(q_rel)))

@@ -16,20 +16,11 @@ import dataclasses
 
 import numpy as np
 
+from .rotations import quat_to_matrix
 from .spec import MusculoskeletonSpec
 
 BLEND_RADIUS = 0.08
 """Distance to a joint origin [m] under which an intermediate waypoint is blended over two bodies."""
-
-
-def quat_to_matrix(q: np.ndarray) -> np.ndarray:
-    """Rotation matrix of unit quaternions (x, y, z, w), [..., 4] -> [..., 3, 3]."""
-    x, y, z, w = np.moveaxis(np.asarray(q, dtype=np.float64), -1, 0)
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
-        np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
-        np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
-    ], -2)
 
 
 @dataclasses.dataclass

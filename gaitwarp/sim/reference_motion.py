@@ -52,7 +52,7 @@ import torch
 
 from .bvh import BvhMotion, axis_rotation, read_bvh
 from .conditions import GAIT_NAMES, Conditions
-from .muscle_layout import quat_to_matrix
+from .rotations import matrix_to_quat, quat_to_matrix, skew_vector
 from .spec import JOINT_DOF_COUNT, JointType, MusculoskeletonSpec
 
 DEFAULT_BVH = Path(__file__).resolve().parents[2] / "assets" / "motion" / "walk.bvh"
@@ -104,23 +104,17 @@ def axis_angle_to_matrix(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
     return np.eye(3) + np.sin(angle) * k + (1.0 - np.cos(angle)) * (k @ k)
 
 
-def _skew_vector(rot: np.ndarray) -> np.ndarray:
-    """(R32 - R23, R13 - R31, R21 - R12) = 2 sin(angle) axis, [..., 3, 3] -> [..., 3]."""
-    return np.stack([rot[..., 2, 1] - rot[..., 1, 2], rot[..., 0, 2] - rot[..., 2, 0],
-                     rot[..., 1, 0] - rot[..., 0, 1]], -1)
-
-
 def rotation_angle(rot: np.ndarray) -> np.ndarray:
     """Angle [rad] of rotation matrices, [..., 3, 3] -> [...]: atan2(|skew part| / 2, (trace - 1) / 2), accurate
     near 0 (where arccos of the trace loses half the digits)."""
-    w = _skew_vector(rot)
+    w = skew_vector(rot)
     return np.arctan2(0.5 * np.linalg.norm(w, axis=-1), 0.5 * (np.trace(rot, axis1=-2, axis2=-1) - 1.0))
 
 
 def matrix_to_rotvec(rot: np.ndarray) -> np.ndarray:
     """Rotation vectors (axis x angle) [rad] of rotation matrices (angles < pi), [..., 3, 3] -> [..., 3]."""
     angle = rotation_angle(rot)
-    w = _skew_vector(rot)
+    w = skew_vector(rot)
     # w = 2 sin(angle) axis; angle / (2 sin angle) -> 1/2 as angle -> 0.
     factor = np.where(angle > 1e-8, angle / (2.0 * np.sin(np.maximum(angle, 1e-8))), 0.5)
     return w * factor[..., None]
@@ -136,35 +130,6 @@ def rotvec_to_matrix(v: np.ndarray) -> np.ndarray:
     k = np.stack([np.stack([zero, -z, y], -1), np.stack([z, zero, -x], -1), np.stack([-y, x, zero], -1)], -2)
     s, c = np.sin(angle)[..., None, None], np.cos(angle)[..., None, None]
     return np.eye(3) + s * k + (1.0 - c) * (k @ k)
-
-
-def matrix_to_quat(rot: np.ndarray) -> np.ndarray:
-    """Unit quaternions (x, y, z, w) with w >= 0 of rotation matrices, [..., 3, 3] -> [..., 4] (Shepperd's method)."""
-    rot = np.asarray(rot, dtype=np.float64)
-    m = rot.reshape(-1, 3, 3)
-    out = np.empty((m.shape[0], 4))
-    tr = np.trace(m, axis1=1, axis2=2)
-    diag = np.stack([m[:, 0, 0], m[:, 1, 1], m[:, 2, 2]], -1)
-    case = np.where(tr > diag.max(-1), 3, np.argmax(diag, -1))
-    for k in range(4):
-        sel = case == k
-        if not sel.any():
-            continue
-        r = m[sel]
-        if k == 3:
-            s = 2.0 * np.sqrt(1.0 + tr[sel])
-            q = np.concatenate([_skew_vector(r) / s[:, None], s[:, None] / 4], -1)
-        else:
-            i, j, l = k, (k + 1) % 3, (k + 2) % 3
-            s = 2.0 * np.sqrt(np.maximum(1.0 + r[:, i, i] - r[:, j, j] - r[:, l, l], 1e-300))
-            q = np.empty((r.shape[0], 4))
-            q[:, i] = s / 4
-            q[:, j] = (r[:, j, i] + r[:, i, j]) / s
-            q[:, l] = (r[:, l, i] + r[:, i, l]) / s
-            q[:, 3] = (r[:, l, j] - r[:, j, l]) / s
-        out[sel] = q
-    out *= np.where(out[:, 3:] < 0.0, -1.0, 1.0)
-    return (out / np.linalg.norm(out, axis=1, keepdims=True)).reshape(rot.shape[:-2] + (4,))
 
 
 # --- the skeleton's coordinates ------------------------------------------------------------------------

@@ -6,12 +6,12 @@ Only ``scripts/convert_model.py`` and the tests use this: the package itself loa
 from __future__ import annotations
 
 import csv
-import math
 import os
 import xml.etree.ElementTree as ET
 
 import numpy as np
 
+from .rotations import matrix_to_quat
 from .spec import ConditionRange, JointType, MusculoskeletonSpec, box_inertia
 
 _JOINT_TYPES = {"Free": JointType.FREE, "Ball": JointType.BALL, "Revolute": JointType.REVOLUTE}
@@ -49,27 +49,6 @@ def orthonormalize(rotation: np.ndarray) -> np.ndarray:
         u[:, -1] *= -1.0
         r = u @ vt
     return r
-
-
-def quat_from_matrix(r: np.ndarray) -> np.ndarray:
-    """Unit quaternion (x, y, z, w) of a rotation matrix, w >= 0."""
-    m = r
-    trace = m[0, 0] + m[1, 1] + m[2, 2]
-    if trace > 0.0:
-        s = math.sqrt(trace + 1.0) * 2.0
-        q = [(m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, 0.25 * s]
-    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
-        s = math.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2]) * 2.0
-        q = [0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s, (m[2, 1] - m[1, 2]) / s]
-    elif m[1, 1] > m[2, 2]:
-        s = math.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2]) * 2.0
-        q = [(m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s, (m[0, 2] - m[2, 0]) / s]
-    else:
-        s = math.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1]) * 2.0
-        q = [(m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s, (m[1, 0] - m[0, 1]) / s]
-    q = np.array(q)
-    q /= np.linalg.norm(q)
-    return q if q[3] >= 0.0 else -q
 
 
 def _parse_xml(path: str) -> ET.Element:
@@ -145,7 +124,7 @@ def read_source_model(skeleton_path: str, muscle_path: str, ranges_path: str) ->
             raise ModelFileError(f"{where}: <Body> and <Joint> need a <Transformation>")
         rot = orthonormalize(_floats(bt.get("linear"), 9, f"{where} Body linear").reshape(3, 3))
         body_xform[i, :3] = _floats(bt.get("translation"), 3, f"{where} Body translation")
-        body_xform[i, 3:] = quat_from_matrix(rot)
+        body_xform[i, 3:] = matrix_to_quat(rot)
         body_mass[i] = float(_floats(body.get("mass"), 1, f"{where} Body mass")[0])
         if body_mass[i] <= 0.0:
             raise ModelFileError(f"{where}: Body mass {body_mass[i]} must be > 0 kg")

@@ -93,7 +93,8 @@ import tempfile
 
 import numpy as np
 
-from .source_xml import ModelFileError, quat_from_matrix
+from .rotations import matrix_to_quat, quat_conj, quat_mul, quat_rotate
+from .source_xml import ModelFileError
 from .spec import JOINT_DOF_COUNT, ConditionRange, JointType, MusculoskeletonSpec
 
 SCHEMA_VERSION = 1
@@ -141,28 +142,6 @@ def default_asset_path() -> str:
 # ---------------------------------------------------------------------------------------------------------------
 
 
-def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    ax, ay, az, aw = a
-    bx, by, bz, bw = b
-    return np.array([
-        aw * bx + ax * bw + ay * bz - az * by,
-        aw * by - ax * bz + ay * bw + az * bx,
-        aw * bz + ax * by - ay * bx + az * bw,
-        aw * bw - ax * bx - ay * by - az * bz,
-    ])
-
-
-def _quat_conj(q: np.ndarray) -> np.ndarray:
-    return np.array([-q[0], -q[1], -q[2], q[3]])
-
-
-def _quat_rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
-    # v' = v + 2 w (u x v) + 2 u x (u x v), u = vector part
-    u, w = q[:3], q[3]
-    t = 2.0 * np.cross(u, v)
-    return v + w * t + np.cross(u, t)
-
-
 def _quat_from_x_to(axis: np.ndarray) -> np.ndarray:
     """Shortest-arc rotation taking +X onto the unit vector ``axis``."""
     x = _COORDINATE_AXES["X"]
@@ -189,7 +168,7 @@ def _principal_inertia(inertia: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     moments, axes = np.linalg.eigh(inertia)
     if np.linalg.det(axes) < 0.0:
         axes[:, 2] *= -1.0
-    return moments, quat_from_matrix(axes)
+    return moments, matrix_to_quat(axes)
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -343,8 +322,8 @@ def write_usd_asset(spec: MusculoskeletonSpec, path: str) -> None:
             joint.CreateCollisionEnabledAttr(False)
             for side, body in ((0, parent), (1, i)):
                 p, q = spec.body_xform[body, :3], spec.body_xform[body, 3:]
-                local_pos = _quat_rotate(_quat_conj(q), spec.joint_position[i] - p)
-                local_rot = _quat_mul(_quat_conj(q), frame)
+                local_pos = quat_rotate(quat_conj(q), spec.joint_position[i] - p)
+                local_rot = quat_mul(quat_conj(q), frame)
                 pos_attr = joint.CreateLocalPos0Attr() if side == 0 else joint.CreateLocalPos1Attr()
                 rot_attr = joint.CreateLocalRot0Attr() if side == 0 else joint.CreateLocalRot1Attr()
                 pos_attr.Set(Gf.Vec3f(*local_pos))
@@ -686,7 +665,7 @@ def load_usd_asset(path: str | None = None) -> MusculoskeletonSpec:
                 raise r.error(f"{where}.physics:axis", f"{axis_token!r} is not one of X, Y, Z")
             q_parent = body_xform[body_parent[i], 3:]
             rot0 = r.array(prim, "physics:localRot0", (4,))
-            world_axis = _quat_rotate(q_parent, _quat_rotate(rot0 / np.linalg.norm(rot0), _COORDINATE_AXES[axis_token]))
+            world_axis = quat_rotate(q_parent, quat_rotate(rot0 / np.linalg.norm(rot0), _COORDINATE_AXES[axis_token]))
             r.agree(f"{where}.physics:axis", joint_axis[i], world_axis, _AXIS_TOL, "joint axis (in the joint frame)")
             limits = [("physics:lowerLimit", joint_lower[i, 0]), ("physics:upperLimit", joint_upper[i, 0])]
             frame = _revolute_frame(joint_axis[i])[1]
@@ -711,9 +690,9 @@ def load_usd_asset(path: str | None = None) -> MusculoskeletonSpec:
             p, q = body_xform[body, :3], body_xform[body, 3:]
             local_pos = r.array(prim, f"physics:localPos{side}", (3,))
             local_rot = r.array(prim, f"physics:localRot{side}", (4,))
-            r.agree(f"{where}.physics:localPos{side}", joint_pos[i], p + _quat_rotate(q, local_pos),
+            r.agree(f"{where}.physics:localPos{side}", joint_pos[i], p + quat_rotate(q, local_pos),
                     _POSITION_TOL, "joint origin in world [m]")
-            expected_rot = _quat_mul(_quat_conj(q), frame)
+            expected_rot = quat_mul(quat_conj(q), frame)
             r.agree(f"{where}.physics:localRot{side}", 1.0, abs(float(np.dot(local_rot, expected_rot))), _AXIS_TOL,
                     "joint frame (|dot| with the world-aligned frame)")
 
