@@ -36,7 +36,8 @@ sys.path.insert(0, REPO)
 from gaitwarp.learn.muscle_net import MuscleCoordinationNetwork  # noqa: E402
 from gaitwarp.sim.builder import build_model  # noqa: E402
 from gaitwarp.sim.muscle_control import MuscleNetworkController, network_input_size  # noqa: E402
-from gaitwarp.sim.reference_rollout import compare_rollouts, reference_rollout, uniform_conditions  # noqa: E402
+from gaitwarp.learn.samplers import ConditionSampler  # noqa: E402
+from gaitwarp.sim.reference_rollout import compare_rollouts, reference_rollout  # noqa: E402
 from gaitwarp.sim.simulator import Simulator  # noqa: E402
 from gaitwarp.sim.usd_asset import load_usd_asset  # noqa: E402
 
@@ -125,7 +126,7 @@ def bench_one(spec, agents: int, device, substeps: int, reps: int) -> dict:
     # Re-conditioning at a reset: write the anatomy of min(N, 4096) agents in place, notify, reset them.
     count = min(agents, RECONDITION_AGENTS)
     ids = torch.randperm(agents, generator=generator)[:count].to(torch_device)
-    conditions = uniform_conditions(msm.condition_layout, count, generator).to(torch_device)
+    conditions = ConditionSampler(msm.condition_layout).sample(count, generator).to(torch_device)
     times = []
     for _ in range(3):
         wp.synchronize_device(device)

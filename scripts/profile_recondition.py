@@ -18,7 +18,7 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
 
 from gaitwarp.sim.builder import CONDITION_MODEL_FLAGS, build_model  # noqa: E402
-from gaitwarp.sim.reference_rollout import uniform_conditions  # noqa: E402
+from gaitwarp.learn.samplers import ConditionSampler  # noqa: E402
 from gaitwarp.sim.simulator import Simulator  # noqa: E402
 from gaitwarp.sim.usd_asset import load_usd_asset  # noqa: E402
 import newton  # noqa: E402
@@ -36,7 +36,7 @@ def main():
     td = wp.device_to_torch(device)
     g = torch.Generator().manual_seed(0)
     ids = torch.randperm(args.agents, generator=g)[:args.count].to(td)
-    c = uniform_conditions(sim.msm.condition_layout, args.count, g).to(td)
+    c = ConditionSampler(sim.msm.condition_layout).sample(args.count, g).to(td)
     parts = {
         "validate": lambda: c.validate(sim.msm.condition_layout),
         "write_conditions": lambda: sim.msm.write_conditions(c, ids),

@@ -57,7 +57,7 @@ class ConditionSampler:
                 noise = self.grid_noise * u
                 u = torch.where(corner, noise, 1.0 - noise)
             value = lo + u * (hi - lo)
-            if f in ANATOMY_FIELDS:
+            if f in ANATOMY_FIELDS and level != 1.0:
                 value = self._healthy[f] + level * (value - self._healthy[f])
             out[f] = value
         return Conditions(**out)

@@ -13,8 +13,9 @@ import torch
 import warp as wp
 
 from ..learn.muscle_net import MuscleCoordinationNetwork
+from ..learn.samplers import ConditionSampler
 from .builder import build_model
-from .conditions import Conditions, ConditionLayout
+from .conditions import ConditionLayout
 from .muscle_control import MuscleNetworkController, network_input_size
 from .simulator import Simulator
 from .spec import MusculoskeletonSpec
@@ -23,16 +24,6 @@ ROLLOUT_AGENTS = 4
 ROLLOUT_SUBSTEPS = 48
 """0.1 s at 480 Hz: long enough to exercise contacts, muscles and the network, short enough that float32
 differences between devices stay at rounding level."""
-
-
-def uniform_conditions(layout: ConditionLayout, count: int, generator: torch.Generator) -> Conditions:
-    """Conditions drawn uniformly in their valid ranges (on the CPU)."""
-    fields = {}
-    for field in ("gait", "skeleton", "torsion", "muscle_length", "muscle_force"):
-        lo = torch.as_tensor(layout.lower[field], dtype=torch.float32)
-        hi = torch.as_tensor(layout.upper[field], dtype=torch.float32)
-        fields[field] = lo + torch.rand((count, lo.shape[0]), generator=generator) * (hi - lo)
-    return Conditions(**fields)
 
 
 def reference_rollout(spec: MusculoskeletonSpec, device: str, *, agents: int = ROLLOUT_AGENTS,
@@ -45,7 +36,7 @@ def reference_rollout(spec: MusculoskeletonSpec, device: str, *, agents: int = R
     """
     generator = torch.Generator().manual_seed(seed)
     layout = ConditionLayout.from_spec(spec)
-    conditions = uniform_conditions(layout, agents, generator)
+    conditions = ConditionSampler(layout).sample(agents, generator)
     sim = Simulator(build_model(spec, agents, device=device, conditions=conditions))
     torch.manual_seed(seed)
     network = MuscleCoordinationNetwork(network_input_size(sim), spec.muscle_count)
