@@ -190,23 +190,15 @@ def _walk(spec, layout, args, conditions):
     import warp as wp
 
     from .export import GaitRecorder
-    from .learn.checkpoint import load_checkpoint
-    from .learn.policy_io import load_muscle_network, load_policy
     from .learn.samplers import ConditionSampler
-    from .sim.gait_env import GaitEnv, GaitEnvConfig
+    from .sim.gait_env import policy_environment
     from .sim.reference_motion import ReferenceMotion
 
     if not os.path.isfile(args.policy):
         raise SystemExit(f"gaitwarp simulate: --policy {args.policy!r}: file not found")
-    device = wp.get_device(args.device)
-    torch_device = wp.device_to_torch(device)
-    payload = load_checkpoint(args.policy, map_location="cpu")
-    network = load_muscle_network(payload, torch_device)
-    env = GaitEnv(spec, args.agents, ReferenceMotion.from_bvh(spec), network,
-                  ConditionSampler(layout, device=torch_device), device=device.alias,
-                  config=GaitEnvConfig(horizon=10 ** 9), seed=args.seed)
-    env.sim.set_conditions(conditions.to(torch_device))
-    policy = load_policy(payload, args.policy, env.num_obs, env.num_actions, torch_device)
+    torch_device = wp.device_to_torch(wp.get_device(args.device))
+    env, policy = policy_environment(args.policy, spec, ReferenceMotion.from_bvh(spec), conditions.to(torch_device),
+                                     ConditionSampler(layout, device=torch_device), device=args.device, seed=args.seed)
     recorder = GaitRecorder(env.sim, 0)
     obs = env.reset()
     activations, phases, joint_q = [], [], []

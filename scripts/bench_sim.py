@@ -86,7 +86,7 @@ def bench_one(spec, agents: int, device, substeps: int, reps: int) -> dict:
     sim = Simulator(msm)
     torch_device = wp.device_to_torch(device)
     torch.manual_seed(0)
-    network = MuscleCoordinationNetwork(network_input_size(sim), spec.muscle_count).to(torch_device)
+    network = MuscleCoordinationNetwork(network_input_size(sim.msm.moment_arm_layout), spec.muscle_count).to(torch_device)
     controller = MuscleNetworkController(sim, network)
     build_s = time.perf_counter() - build_start
     generator = torch.Generator().manual_seed(0)

@@ -27,12 +27,10 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
 
 from gaitwarp.gait.angles import SAGITTAL, band_fraction, plot_sagittal, sagittal_coordinates  # noqa: E402
-from gaitwarp.learn.checkpoint import load_checkpoint  # noqa: E402
-from gaitwarp.learn.policy_io import load_muscle_network, load_policy  # noqa: E402
 from gaitwarp.learn.ppo import ActorCritic  # noqa: E402
 from gaitwarp.learn.samplers import ConditionSampler  # noqa: E402
 from gaitwarp.sim.conditions import ConditionLayout, Conditions  # noqa: E402
-from gaitwarp.sim.gait_env import GaitEnv, GaitEnvConfig  # noqa: E402
+from gaitwarp.sim.gait_env import GaitEnv, policy_environment  # noqa: E402
 from gaitwarp.sim.reference_motion import ReferenceMotion  # noqa: E402
 from gaitwarp.sim.usd_asset import load_usd_asset  # noqa: E402
 
@@ -83,21 +81,12 @@ def main(argv=None):
     sampler = ConditionSampler(layout, device=torch_device)
     joint_coords = sagittal_coordinates(spec, "R")
 
-    payload = load_checkpoint(args.policy, map_location="cpu")
-    network = load_muscle_network(payload, torch_device)
-
-    def make_env(conditions):
-        env = GaitEnv(spec, conditions.agent_count, reference, network, sampler, device=device.alias,
-                      config=GaitEnvConfig(horizon=10 ** 9), seed=1)
-        env.sim.set_conditions(conditions)
-        return env
-
-    env = make_env(healthy)
-    policy = load_policy(payload, args.policy, env.num_obs, env.num_actions, torch_device)
+    env, policy = policy_environment(args.policy, spec, reference, healthy, sampler, device=device.alias)
     fallen_h, speed_h, phases, angles = rollout(env, policy, args.seconds, joint_coords)
     target_h = env.target_speed().cpu().numpy()
     full = sampler.sample(count, torch.Generator(device=torch_device).manual_seed(7), level=1.0)
-    fallen_f, _, _, _ = rollout(make_env(full), policy, args.seconds, joint_coords)
+    env_full, _ = policy_environment(args.policy, spec, reference, full, sampler, device=device.alias)
+    fallen_f, _, _, _ = rollout(env_full, policy, args.seconds, joint_coords)
 
     # Joint angles of the healthy reference gait (stride = cadence = 1), binned by phase into 51 points.
     centre = (grid[:, 0] == 1.0) & (grid[:, 1] == 1.0)

@@ -83,13 +83,12 @@ def main(argv=None):
     torch.manual_seed(args.seed)
     # Sizes are fixed by the model: J^T non-zeros + rotational DoF in, muscles out.
     arm_layout = compute_moment_arm_layout(spec, compute_anchors(spec))
-    network = MuscleCoordinationNetwork(len(arm_layout.entry_dof) + spec.dof_count - 6, spec.muscle_count)
+    network = MuscleCoordinationNetwork(network_input_size(arm_layout), spec.muscle_count)
     torch_device = wp.device_to_torch(wp.get_device(args.device))
     network.to(torch_device)
     sampler = ConditionSampler(layout, SamplingMode(args.sampling), device=torch_device)
     env = GaitEnv(spec, args.envs, reference, network, sampler, device=args.device, config=GaitEnvConfig(),
                   seed=args.seed)
-    assert network_input_size(env.sim) == network.layers[0].in_features
     env.curriculum_level = 0.0
     muscle_trainer = MuscleNetworkTrainer(network, arm_layout.entry_muscle, arm_layout.entry_dof, spec.dof_count,
                                           MuscleTrainingConfig(capacity=args.muscle_buffer))

@@ -37,7 +37,7 @@ def network_input_size_for(spec):
 
 def test_shapes_and_finiteness(spec, reference):
     env = _env(spec, reference)
-    assert network_input_size(env.sim) == network_input_size_for(spec)
+    assert network_input_size(env.msm.moment_arm_layout) == network_input_size_for(spec)
     obs = env.reset()
     assert obs.shape == (3, env.num_obs) and env.num_actions == spec.dof_count - 6 + 1
     # 23 bodies x (position 3, 6D rotation 6, velocity 3, angular velocity 3) + phase 2 + J^T P 50 + C 279

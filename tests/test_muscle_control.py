@@ -28,7 +28,7 @@ def test_forward_into_equals_forward_and_bounds():
 def test_controller_input_and_excitations(spec):
     sim = Simulator(build_model(spec, 2, device="cpu"))
     torch.manual_seed(1)
-    net = MuscleCoordinationNetwork(network_input_size(sim), spec.muscle_count)
+    net = MuscleCoordinationNetwork(network_input_size(sim.msm.moment_arm_layout), spec.muscle_count)
     ctl = MuscleNetworkController(sim, net)
     D = sim.msm.dof_count
     gen = torch.Generator().manual_seed(2)
@@ -77,7 +77,7 @@ def test_muscle_regression_realises_the_desired_torque(spec):
 
     sim = Simulator(build_model(spec, 4, device="cpu"))
     torch.manual_seed(3)
-    net = MuscleCoordinationNetwork(network_input_size(sim), spec.muscle_count, hidden=(64, 64))
+    net = MuscleCoordinationNetwork(network_input_size(sim.msm.moment_arm_layout), spec.muscle_count, hidden=(64, 64))
     ctl = MuscleNetworkController(sim, net)
     lay = sim.msm.moment_arm_layout
     trainer = MuscleNetworkTrainer(net, lay.entry_muscle, lay.entry_dof, sim.msm.dof_count,

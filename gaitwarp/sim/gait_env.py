@@ -19,10 +19,13 @@ import newton
 import torch
 import warp as wp
 
+from ..learn.checkpoint import load_checkpoint
 from ..learn.muscle_net import NETWORK_INPUT_SCALE, MuscleCoordinationNetwork
-from ..learn.ppo import VecEnv
+from ..learn.policy_io import load_muscle_network, load_policy
+from ..learn.ppo import ActorCritic, VecEnv
 from ..learn.samplers import ConditionSampler
 from .builder import build_model
+from .conditions import Conditions
 from .muscle_control import MuscleNetworkController
 from .reference_motion import ReferenceMotion, leg_scale
 from .simulator import Simulator, SimulatorConfig
@@ -77,18 +80,21 @@ class GaitEnv(VecEnv):
         config: Options.
         sim_config: Simulator options.
         seed: Seed of the environment's own random numbers (phases, conditions).
+        conditions: The agents' first conditions; drawn from ``sampler`` if None.
     """
 
     def __init__(self, spec: MusculoskeletonSpec, num_envs: int, reference: ReferenceMotion,
                  network: MuscleCoordinationNetwork, sampler: ConditionSampler, *, device: str | None = None,
-                 config: GaitEnvConfig | None = None, sim_config: SimulatorConfig | None = None, seed: int = 0):
+                 config: GaitEnvConfig | None = None, sim_config: SimulatorConfig | None = None, seed: int = 0,
+                 conditions: Conditions | None = None):
         self.config = config or GaitEnvConfig()
         self.spec, self.reference, self.sampler = spec, reference, sampler
         self.generator_device = wp.device_to_torch(wp.get_device(device))
         self.generator = torch.Generator(device=self.generator_device).manual_seed(seed)
         self.curriculum_level = 1.0
         """Anatomy curriculum in [0, 1] for newly sampled conditions (the trainer raises it)."""
-        conditions = sampler.sample(num_envs, self.generator, level=self.curriculum_level)
+        if conditions is None:
+            conditions = sampler.sample(num_envs, self.generator, level=self.curriculum_level)
         self.msm = build_model(spec, num_envs, device=device, conditions=conditions)
         self.sim = Simulator(self.msm, sim_config)
         self.device = self.generator_device
@@ -306,6 +312,18 @@ class GaitEnv(VecEnv):
         self.sim.set_conditions(conditions.to(self.device), ids)
         self._restart(mask)
         return mask
+
+
+def policy_environment(policy_path: str, spec: MusculoskeletonSpec, reference: ReferenceMotion, conditions: Conditions,
+                       sampler: ConditionSampler, *, device: str | None = None, seed: int = 1
+                       ) -> tuple[GaitEnv, ActorCritic]:
+    """An environment for running an exported policy (``scripts/train_policy.py``'s ``policy.pt``): its muscle
+    network in the substeps, the given conditions, no time-outs; and the policy, checked against it."""
+    payload = load_checkpoint(policy_path, map_location="cpu")
+    torch_device = wp.device_to_torch(wp.get_device(device))
+    env = GaitEnv(spec, conditions.agent_count, reference, load_muscle_network(payload, torch_device), sampler,
+                  device=device, config=GaitEnvConfig(horizon=10 ** 9), seed=seed, conditions=conditions)
+    return env, load_policy(payload, policy_path, env.num_obs, env.num_actions, torch_device)
 
 
 def _quat_rotate(q: torch.Tensor, v: torch.Tensor) -> torch.Tensor:

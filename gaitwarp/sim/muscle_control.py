@@ -16,12 +16,13 @@ import warp as wp
 from ..kernels import pd
 from ..learn.muscle_net import NETWORK_INPUT_SCALE, MuscleCoordinationNetwork
 from .builder import pd_damping
+from .muscle_layout import MomentArmLayout
 from .spec import JointType
 
 
-def network_input_size(sim) -> int:
-    """Length of the network input row: J^T non-zeros plus rotational DoF."""
-    return int(sim.msm.moment_arm_layout.entry_dof.shape[0]) + sim.msm.dof_count - 6
+def network_input_size(layout: MomentArmLayout) -> int:
+    """Length of the network input row: J^T non-zeros plus rotational DoF (all but the root's 6)."""
+    return int(layout.entry_dof.shape[0]) + int(layout.dof_body.shape[0]) - 6
 
 
 class MuscleNetworkController:
@@ -61,7 +62,7 @@ class MuscleNetworkController:
         """Target angles of the rotational DoF [rad], [A, D - 6] (the policy's PD targets); zero pose by default."""
         self.desired_torque = wp.zeros((A, D - 6), dtype=float, device=self.device)
         """tau_des of the last substep [N m], [A, D - 6]."""
-        self.network_input = wp.zeros((A, network_input_size(sim)), dtype=float, device=self.device)
+        self.network_input = wp.zeros((A, network_input_size(sim.msm.moment_arm_layout)), dtype=float, device=self.device)
         """The network input of the last substep, [A, N + D - 6]."""
         torch_device = wp.device_to_torch(self.device)
         self._input_torch = wp.to_torch(self.network_input)

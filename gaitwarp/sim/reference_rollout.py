@@ -39,7 +39,7 @@ def reference_rollout(spec: MusculoskeletonSpec, device: str, *, agents: int = R
     conditions = ConditionSampler(layout).sample(agents, generator)
     sim = Simulator(build_model(spec, agents, device=device, conditions=conditions))
     torch.manual_seed(seed)
-    network = MuscleCoordinationNetwork(network_input_size(sim), spec.muscle_count)
+    network = MuscleCoordinationNetwork(network_input_size(sim.msm.moment_arm_layout), spec.muscle_count)
     network.to(wp.device_to_torch(sim.device))
     controller = MuscleNetworkController(sim, network)
     targets = 0.1 * (2.0 * torch.rand(tuple(controller.target_q.shape), generator=generator) - 1.0)
