@@ -16,6 +16,7 @@ import dataclasses
 import math
 
 import newton
+import numpy as np
 import torch
 import warp as wp
 
@@ -117,9 +118,11 @@ class GaitEnv(VecEnv):
         hi = {f: torch.as_tensor(self.msm.condition_layout.upper[f], dtype=torch.float32, device=self.device)
               for f in self.msm.condition_layout.upper}
         self._condition_lo, self._condition_hi = lo, hi
+        # Integer column indices: indexing with a bool mask would synchronise with the host every step.
         self._muscle_columns = {
-            "muscle_length": torch.as_tensor(self.msm.condition_layout.muscle_length_conditioned, device=self.device),
-            "muscle_force": torch.as_tensor(self.msm.condition_layout.muscle_force_conditioned, device=self.device),
+            f: torch.as_tensor(np.flatnonzero(mask), dtype=torch.long, device=self.device)
+            for f, mask in (("muscle_length", self.msm.condition_layout.muscle_length_conditioned),
+                            ("muscle_force", self.msm.condition_layout.muscle_force_conditioned))
         }
         self.phase = torch.zeros(num_envs, device=self.device)
         """Gait phase of each agent in cycles, [A] (the fractional part is the position in the cycle)."""
