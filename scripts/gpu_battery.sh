@@ -3,11 +3,12 @@
 # are unpacked (../shared/gpu/README.md; usd-core travels as a wheel in .whl/):
 #   bash .gpu/p2/unpack.sh && python3 -m pip install -q --no-index --no-deps --target /tmp/site .whl/*.whl \
 #     && bash scripts/gpu_battery.sh check
-#   bash scripts/gpu_battery.sh recondition | bench | train [minutes]        (later calls, machine still warm)
+#   bash scripts/gpu_battery.sh recondition | bench | train [minutes [agents]]   (later calls, machine still warm)
 # Results land under $OUT (or out/gpu). The first run on a fresh machine also compiles the kernels (~2 min).
-# Training resumes across machines: the checkpoint comes back split into 15 MB parts (run/ckpt.part.*, as
-# device results are at most 16 MB a file); copy them into runs/gait/ here and name that folder in the next
-# call's carry, and the train step joins them before resuming.
+# Training resumes across calls (in /tmp/gwrun while the machine stays warm) and across machines: the
+# checkpoint comes back split into 15 MB parts (run/ckpt.part.*, as device results are at most 16 MB a
+# file); copy them into runs/gait/ here and name that folder in the next call's carry, and the train step
+# joins them before resuming on a fresh machine.
 set -u
 out=${OUT:-out/gpu}
 mkdir -p "$out"
@@ -18,12 +19,16 @@ case "$step" in
   recondition) python3 scripts/profile_recondition.py --device cuda:0 --agents 8192 --count 4096 --reps 3 ;;
   bench) python3 scripts/bench_sim.py --device cuda:0 --agents 1024 4096 8192 16384 --reps 10 --peer --check --out "$out" ;;
   train)
-    mkdir -p "$out/run"
-    if ls runs/gait/ckpt.part.* >/dev/null 2>&1; then
-      cat runs/gait/ckpt.part.* > "$out/run/checkpoint.pt"
-      cp runs/gait/log.csv "$out/run/" 2>/dev/null || true
+    # The run lives in /tmp/gwrun, which outlasts a call while the machine stays warm; a fresh machine
+    # starts from the parts in runs/gait/ (if carried), else from scratch.
+    run=/tmp/gwrun
+    mkdir -p "$run" "$out/run"
+    if [ ! -f "$run/checkpoint.pt" ] && ls runs/gait/ckpt.part.* >/dev/null 2>&1; then
+      cat runs/gait/ckpt.part.* > "$run/checkpoint.pt"
+      cp runs/gait/log.csv "$run/" 2>/dev/null || true
     fi
-    python3 scripts/train_policy.py --device cuda:0 --envs 4096 --minutes "${2:-6}" --run "$out/run" --no-progress
-    split -b 15m "$out/run/checkpoint.pt" "$out/run/ckpt.part." && rm -f "$out/run/checkpoint.pt" ;;
+    python3 scripts/train_policy.py --device cuda:0 --envs "${3:-4096}" --minutes "${2:-6}" --run "$run" --no-progress
+    cp "$run/policy.pt" "$run/log.csv" "$out/run/"
+    split -b 15m "$run/checkpoint.pt" "$out/run/ckpt.part." ;;
   *) echo "unknown step $step (check|recondition|bench|train)"; exit 2 ;;
 esac 2>&1 | grep -v '^Module '

@@ -4,8 +4,9 @@
     python scripts/train_policy.py --device cuda:0 --envs 4096 --minutes 20 --run runs/gait   # resumes
 
 PPO updates alternate with regression of the muscle network on the (J^T A, tau_des - J^T P) tuples of
-the same rollouts (Generative GaitNet). Anatomies start healthy and widen to the full condition range
-over ``--curriculum-iterations``. Every chunk ends with an atomic checkpoint ``<run>/checkpoint.pt``
+the same rollouts (Generative GaitNet); a fresh run first fits the muscle network to perturbed states of
+the reference cycle (``--muscle-warmup``, :meth:`GaitEnv.reference_tuples`). Anatomies start healthy and
+widen to the full condition range over ``--curriculum-iterations``. Every chunk ends with an atomic checkpoint ``<run>/checkpoint.pt``
 (everything needed to resume) and a small ``<run>/policy.pt`` (policy + normaliser + muscle network,
 what the demo and the data generation load); metrics go to ``<run>/log.csv``.
 """
@@ -72,6 +73,11 @@ def main(argv=None):
     parser.add_argument("--curriculum-iterations", type=int, default=2000, help="iterations from healthy to full range")
     parser.add_argument("--sampling", choices=[m.value for m in SamplingMode], default="uniform")
     parser.add_argument("--muscle-buffer", type=int, default=200_000, help="muscle-network tuples kept")
+    parser.add_argument("--muscle-warmup", type=int, default=20,
+                        help="rounds of muscle-network regression on reference-cycle tuples before a fresh run")
+    parser.add_argument("--learning-rate", type=float, default=3e-4, help="PPO's initial Adam learning rate")
+    parser.add_argument("--desired-kl", type=float, default=0.01,
+                        help="KL target of the adaptive learning rate (rsl_rl's schedule); 0 keeps it fixed")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
@@ -88,17 +94,22 @@ def main(argv=None):
     network.to(torch_device)
     sampler = ConditionSampler(layout, SamplingMode(args.sampling), device=torch_device)
     env = GaitEnv(spec, args.envs, reference, network, sampler, device=args.device, config=GaitEnvConfig(),
-                  seed=args.seed)
-    env.curriculum_level = 0.0
+                  seed=args.seed, curriculum_level=0.0)
     muscle_trainer = MuscleNetworkTrainer(network, arm_layout.entry_muscle, arm_layout.entry_dof, spec.dof_count,
                                           MuscleTrainingConfig(capacity=args.muscle_buffer))
     env.muscle_tuple_sink = muscle_trainer.add
     curriculum = _Curriculum(env, args.curriculum_iterations)
     generator = torch.Generator().manual_seed(args.seed)
-    trainer = Trainer(env, TrainerConfig.from_dict({"steps_per_env": args.steps_per_env}), seed=args.seed,
+    checkpoint = os.path.join(args.run, "checkpoint.pt")
+    if not os.path.exists(checkpoint) and args.muscle_warmup:
+        log = muscle_trainer.warm_start(env.reference_tuples, args.muscle_warmup, generator=generator,
+                                        progress=not args.no_progress)
+        print(f"muscle network warm start: torque error {log['muscle_torque_rms_Nm']:.1f} N m RMS", flush=True)
+    trainer = Trainer(env, TrainerConfig.from_dict({
+        "steps_per_env": args.steps_per_env,
+        "algorithm": {"learning_rate": args.learning_rate, "desired_kl": args.desired_kl or None}}), seed=args.seed,
                       callbacks=[_MuscleUpdate(muscle_trainer, generator), curriculum],
                       extra_state={"muscle_trainer": muscle_trainer, "curriculum": curriculum})
-    checkpoint = os.path.join(args.run, "checkpoint.pt")
     if os.path.exists(checkpoint):
         trainer.load(checkpoint, reset_env=True)
         print(f"resumed from {checkpoint} at iteration {trainer.iteration}", flush=True)

@@ -132,3 +132,42 @@ def test_reconditioned_agents_are_reported_as_truncated(spec, reference):
     assert bool(done[1]) and bool(extras["time_outs"][1])
     assert not bool(done[0]) and not bool(done[2])
     assert int(env.episode_step[1]) == 0
+
+
+def test_reference_tuples_are_the_controller_input_at_perturbed_reference_states(spec, reference):
+    """Rows equal (J^T A, kp (target - q) - kd qd - J^T P) / 200 at the pose the env was put in, with the
+    noise in proportion to the cycle: joints the walk does not move (spine) stay at their reference angle."""
+    from gaitwarp.sim.muscle_control import NETWORK_INPUT_SCALE
+
+    env = _env(spec, reference, n=4)
+    rows = env.reference_tuples()
+    ctl, sim = env.controller, env.sim
+    N = sim.msm.moment_arm_layout.entry_dof.shape[0]
+    assert rows.shape == (4, N + spec.dof_count - 6) and torch.isfinite(rows).all()
+    q, qd = sim.torch("joint_q")[:, 7:], sim.torch("joint_qd")[:, 6:]
+    kp, kd = wp.to_torch(ctl.dof_kp)[6:], wp.to_torch(ctl.dof_kd)[6:]
+    tau = kp * (wp.to_torch(ctl.target_q) - q) - kd * qd
+    torch.testing.assert_close(rows[:, N:] * NETWORK_INPUT_SCALE, tau - sim.torch("jtp")[:, 6:], rtol=1e-4, atol=1e-3)
+    torch.testing.assert_close(rows[:, :N] * NETWORK_INPUT_SCALE, sim.torch("jta"), rtol=1e-5, atol=1e-4)
+    # Coordinates the cycle holds still (spine, neck, head) get only the 0.01 rad floor.
+    cycle_q, _ = reference.pose(torch.linspace(0, 1, 50))
+    still = cycle_q[:, 7:].std(0) < 1e-6
+    assert int(still.sum()) >= 9
+    assert float((q[:, still] - cycle_q[:1, 7:][:, still]).abs().max()) < 0.06  # 6 sigma
+    assert float((q[:, ~still] - cycle_q[:1, 7:][:, ~still]).abs().max()) > 0.06  # the moving joints are spread
+
+
+def test_muscle_warm_start_lowers_the_torque_error(spec, reference):
+    """Regression on reference tuples lowers the torque error on fresh reference tuples (held out)."""
+    from gaitwarp.learn.muscle_training import MuscleNetworkTrainer, MuscleTrainingConfig
+
+    env = _env(spec, reference, n=8)
+    lay = env.msm.moment_arm_layout
+    trainer = MuscleNetworkTrainer(env.network, lay.entry_muscle, lay.entry_dof, spec.dof_count,
+                                   MuscleTrainingConfig(capacity=64, batch_size=32, epochs=20))
+    held_out = torch.cat([env.reference_tuples() for _ in range(4)])
+    before = float(trainer.loss(held_out)[1].detach())
+    trainer.warm_start(env.reference_tuples, 4, lr=3e-3, generator=torch.Generator().manual_seed(0))
+    after = float(trainer.loss(held_out)[1].detach())
+    assert after < 0.8 * before, (before, after)
+    assert trainer.optimizer.param_groups[0]["lr"] == trainer.config.lr

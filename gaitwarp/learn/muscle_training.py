@@ -11,8 +11,10 @@ i.e. ||J^T A a + J^T P - tau_des||^2 / s^2, with a small L2 on the activations (
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 
 import torch
+from tqdm import tqdm
 
 from .muscle_net import NETWORK_INPUT_SCALE, MuscleCoordinationNetwork
 
@@ -98,6 +100,26 @@ class MuscleNetworkTrainer:
                 self.optimizer.step()
                 total, rms, steps = total + loss.detach(), rms + error.detach(), steps + 1
         return {"muscle_loss": float(total / steps), "muscle_torque_rms_Nm": float(rms / steps) * NETWORK_INPUT_SCALE}
+
+    def warm_start(self, sample_rows: Callable[[], torch.Tensor], rounds: int, *, lr: float = 1e-3,
+                   generator: torch.Generator | None = None, progress: bool = False) -> dict[str, float]:
+        """Fits the network before any rollout: ``rounds`` times, refill the whole buffer from
+        ``sample_rows()`` (input rows [batch, N + D - 6], e.g. :meth:`GaitEnv.reference_tuples`) and
+        :meth:`train` on it at learning rate ``lr``; the configured rate is restored afterwards.
+        Returns the last round's log."""
+        for group in self.optimizer.param_groups:
+            group["lr"] = lr
+        log: dict[str, float] = {}
+        for _ in tqdm(range(rounds), desc="muscle warm start", disable=not progress):
+            filled = 0
+            while filled < self.config.capacity:
+                rows = sample_rows()
+                self.add(rows)
+                filled += rows.shape[0]
+            log = self.train(generator)
+        for group in self.optimizer.param_groups:
+            group["lr"] = self.config.lr
+        return log
 
     def state_dict(self) -> dict:
         """Network and optimizer. The tuple buffer (up to a GB) is left out: after a resume it refills from

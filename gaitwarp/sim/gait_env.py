@@ -81,18 +81,19 @@ class GaitEnv(VecEnv):
         config: Options.
         sim_config: Simulator options.
         seed: Seed of the environment's own random numbers (phases, conditions).
-        conditions: The agents' first conditions; drawn from ``sampler`` if None.
+        conditions: The agents' first conditions; drawn from ``sampler`` at ``curriculum_level`` if None.
+        curriculum_level: Anatomy curriculum in [0, 1] of the conditions the sampler draws (0 healthy).
     """
 
     def __init__(self, spec: MusculoskeletonSpec, num_envs: int, reference: ReferenceMotion,
                  network: MuscleCoordinationNetwork, sampler: ConditionSampler, *, device: str | None = None,
                  config: GaitEnvConfig | None = None, sim_config: SimulatorConfig | None = None, seed: int = 0,
-                 conditions: Conditions | None = None):
+                 conditions: Conditions | None = None, curriculum_level: float = 1.0):
         self.config = config or GaitEnvConfig()
         self.spec, self.reference, self.sampler = spec, reference, sampler
         self.generator_device = wp.device_to_torch(wp.get_device(device))
         self.generator = torch.Generator(device=self.generator_device).manual_seed(seed)
-        self.curriculum_level = 1.0
+        self.curriculum_level = curriculum_level
         """Anatomy curriculum in [0, 1] for newly sampled conditions (the trainer raises it)."""
         if conditions is None:
             conditions = sampler.sample(num_envs, self.generator, level=self.curriculum_level)
@@ -134,6 +135,7 @@ class GaitEnv(VecEnv):
         self._control_steps = 0
         self._reference_state = self.msm.model.state()
         self._graph = None
+        self._cycle_spread = None
         self.muscle_tuple_sink = None
         """If set, called after every control step with the muscle network's last input rows [A, N + D - 6]
         (the tuples the network is regressed on)."""
@@ -302,6 +304,42 @@ class GaitEnv(VecEnv):
             done = done | reconditioned
         extras = {"time_outs": time_out, "reward_terms": terms}
         return self._observation(), reward, done, extras
+
+    def reference_tuples(self, spread: float = 0.3, pose_floor: float = 0.01, velocity_floor: float = 0.1,
+                         target_noise: float = 0.02) -> torch.Tensor:
+        """Muscle-network input rows [A, N + D - 6] near each agent's reference cycle, without simulating.
+
+        Each agent is put at a random phase of its reference cycle, with Gaussian noise on each rotational
+        coordinate and velocity of ``spread`` x that coordinate's standard deviation over the cycle plus
+        ``pose_floor`` [rad] / ``velocity_floor`` [rad/s]; its PD target is the unperturbed reference pose
+        plus ``target_noise`` [rad] (a policy residual): the states a rollout visits while tracking the
+        cycle. Noise in proportion to the cycle keeps joints the walk hardly moves (spine, neck) near their
+        pose: 0.1 rad there stretches the short spinal muscles into kN of passive force no muscle can
+        answer, and such rows would dominate the regression. Regressing the network on these rows before
+        the first rollout (``scripts/train_policy.py --muscle-warmup``) starts the rollouts with muscles
+        that roughly realise the PD torques, instead of an untrained network that drops every agent. The
+        agents are left in those poses: call :meth:`reset` before stepping.
+        """
+        A = self.num_envs
+        if self._cycle_spread is None:
+            q, qd = self.reference.pose(torch.linspace(0.0, 1.0, 101, device=self.device)[:-1])
+            self._cycle_spread = q[:, 7:].std(0), qd[:, 6:].std(0)
+        q_spread, qd_spread = self._cycle_spread
+        phase = torch.rand(A, generator=self.generator, device=self.device)
+        stride, cadence, global_scale, leg = self._gait_scales()
+        q, qd = self.reference.pose(phase, stride, cadence, global_scale, leg)
+
+        def noise(scale):
+            return scale * torch.randn((A, scale.shape[-1]), generator=self.generator, device=self.device)
+
+        target = q[:, 7:] + noise(torch.full_like(q_spread, target_noise))
+        q = torch.cat([q[:, :7], q[:, 7:] + noise(spread * q_spread + pose_floor)], dim=1)
+        qd = torch.cat([qd[:, :6], qd[:, 6:] + noise(spread * cadence[:, None] * qd_spread + velocity_floor)], dim=1)
+        self.sim.reset(joint_q=q, joint_qd=qd)
+        self.sim.eval_jacobians()
+        wp.to_torch(self.controller.target_q).copy_(target)
+        self.controller.eval_network_input(self.sim)
+        return wp.to_torch(self.controller.network_input).clone()
 
     def _recondition_ended(self) -> torch.Tensor:
         """Gives the agents that ended since the last round new conditions and restarts them; returns their

@@ -69,7 +69,8 @@ class MuscleNetworkController:
         self._excitation = sim.torch("muscle_excitation")
         self._buffers = network.buffers_for(A, torch_device)
 
-    def __call__(self, sim) -> None:
+    def eval_network_input(self, sim) -> None:
+        """tau_des and the network input rows at the current state (J^T A and J^T P must be current)."""
         msm, ms = sim.msm, sim.muscle_state
         A, D = msm.agent_count, msm.dof_count
         wp.launch(pd.eval_desired_torque, dim=(A, D - 6), device=self.device, inputs=[
@@ -77,6 +78,9 @@ class MuscleNetworkController:
             self.target_q], outputs=[self.desired_torque])
         wp.launch(pd.assemble_muscle_network_input, dim=(A, self.network_input.shape[1]), device=self.device, inputs=[
             NETWORK_INPUT_SCALE, ms.jta.shape[1], ms.jta, ms.jtp, self.desired_torque], outputs=[self.network_input])
+
+    def __call__(self, sim) -> None:
+        self.eval_network_input(sim)
         if self.device.is_cuda:
             # torch must run on Warp's stream so both land in order (and in the same graph when capturing).
             with torch.cuda.stream(wp.stream_to_torch(wp.get_stream(self.device))):
