@@ -78,6 +78,8 @@ def main(argv=None):
     parser.add_argument("--learning-rate", type=float, default=3e-4, help="PPO's initial Adam learning rate")
     parser.add_argument("--desired-kl", type=float, default=0.01,
                         help="KL target of the adaptive learning rate (rsl_rl's schedule); 0 keeps it fixed")
+    parser.add_argument("--init-log-std", type=float, default=0.0,
+                        help="initial log std of the actions (0: std 1 = 0.04 rad of residual, as Generative GaitNet)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
@@ -106,7 +108,7 @@ def main(argv=None):
                                         progress=not args.no_progress)
         print(f"muscle network warm start: torque error {log['muscle_torque_rms_Nm']:.1f} N m RMS", flush=True)
     trainer = Trainer(env, TrainerConfig.from_dict({
-        "steps_per_env": args.steps_per_env,
+        "steps_per_env": args.steps_per_env, "policy": {"init_log_std": args.init_log_std},
         "algorithm": {"learning_rate": args.learning_rate, "desired_kl": args.desired_kl or None}}), seed=args.seed,
                       callbacks=[_MuscleUpdate(muscle_trainer, generator), curriculum],
                       extra_state={"muscle_trainer": muscle_trainer, "curriculum": curriculum})
