@@ -98,7 +98,11 @@ def cmd_import(args) -> None:
     summary = {"c3d": args.c3d, "stride": gait.stride, "cadence": gait.cadence, "stride_length_m": gait.stride_length,
                "cycle_duration_s": gait.cycle_duration, "skeleton_scales": gait.skeleton_scales,
                "marker_rms_mm": gait.marker_rms_mm, "normative_band_fraction": {j: band_fraction(c, j) for j, c in curves.items()},
-               "seconds": time.perf_counter() - start}
+               "simulated": None if simulated is None else {
+                  "policy": os.path.relpath(SHIPPED_POLICY, REPO), "walked_s": simulated["walked_s"],
+                  "fell_after_s": simulated["fell_after_s"],
+                  "normative_band_fraction": {j: band_fraction(c, j) for j, c in simulated["curves"].items()}},
+              "seconds": time.perf_counter() - start}
     with open(os.path.join(args.out, "gait.json"), "w") as f:
         json.dump(summary, f, indent=2)
     plot_sagittal({f"trial ({gait.start_foot} leg)": curves}, os.path.join(args.out, "joint_angles.png"),
@@ -160,30 +164,40 @@ def cmd_simulate(args) -> None:
     conditions = ConditionSampler(layout).sample(args.agents, torch.Generator().manual_seed(args.seed))
     os.makedirs(args.out, exist_ok=True)
     if args.policy:
-        sim, recorder, activations, phases, joint_q, reference = _walk(spec, layout, args, conditions)
+        walk = _walk(spec, layout, args.policy, conditions, args.seconds, args.device, args.seed)
+        sim, recorder = walk["sim"], walk["recorder"]
+        if walk["fell_after_s"] is not None:
+            print(f"agent 0 fell after {walk['fell_after_s']:.2f} s: the recording ends there")
     else:
         from .sim.builder import build_model
         from .sim.simulator import Simulator
 
         sim = Simulator(build_model(spec, args.agents, device=args.device, pd_gain_scale=10.0))
         sim.set_conditions(conditions)
-        recorder, activations, phases = GaitRecorder(sim, 0), None, None
+        recorder, walk = GaitRecorder(sim, 0), None
         for i in tqdm(range(int(round(args.seconds / sim.config.dt))), desc="simulate (standing)", unit="substep"):
             sim.step()
             if i % 16 == 0:
                 recorder.capture()
     path = os.path.join(args.out, "agent0.usda")
     write_gait_usd(path, spec, [recorder.recording(fps=30.0, name="agent0")])
-    if activations is not None:
-        _plot_activations(spec, np.array(activations), np.array(phases), os.path.join(args.out, "activations.png"))
-        _plot_simulated_angles(spec, reference, np.array(joint_q), np.array(phases), os.path.join(args.out, "joint_angles.png"))
+    if walk is not None and walk["phases"]:
+        from .gait.angles import plot_sagittal
+
+        phases = np.array(walk["phases"])
+        _plot_activations(spec, np.array(walk["activations"]), phases, os.path.join(args.out, "activations.png"))
+        curves = _simulated_curves(spec, walk["reference"], np.array(walk["joint_q"]), phases, "R")
+        plot_sagittal({"simulated agent 0 (right leg)": curves}, os.path.join(args.out, "joint_angles.png"),
+                      title="gaitwarp simulate")
     pelvis = sim.torch("body_q")[:, 0, 1]
     print(f"{args.agents} agents, {args.seconds} s: pelvis height {float(pelvis.min()):.3f}-{float(pelvis.max()):.3f} m, "
           f"diverged {sim.diverged_agents().numel()}; wrote {args.out}")
 
 
-def _walk(spec, layout, args, conditions):
-    """Rolls out a trained policy; returns the simulator, agent 0's recorder, its activations and phases."""
+def _walk(spec, layout, policy_path: str, conditions, seconds: float, device, seed: int) -> dict:
+    """Rolls out a trained policy until ``seconds`` pass or agent 0 falls (a fall restarts an agent, which a
+    recording should not show); returns the simulator, agent 0's recorder, activations, phases and joint_q,
+    the reference and ``fell_after_s`` (None if agent 0 stayed up)."""
     import torch
     from tqdm import tqdm
 
@@ -194,35 +208,41 @@ def _walk(spec, layout, args, conditions):
     from .sim.gait_env import policy_environment
     from .sim.reference_motion import ReferenceMotion
 
-    if not os.path.isfile(args.policy):
-        raise SystemExit(f"gaitwarp simulate: --policy {args.policy!r}: file not found")
-    torch_device = wp.device_to_torch(wp.get_device(args.device))
-    env, policy = policy_environment(args.policy, spec, ReferenceMotion.from_bvh(spec), conditions.to(torch_device),
-                                     ConditionSampler(layout, device=torch_device), device=args.device, seed=args.seed)
+    if not os.path.isfile(policy_path):
+        raise SystemExit(f"gaitwarp: --policy {policy_path!r}: file not found")
+    torch_device = wp.device_to_torch(wp.get_device(device))
+    env, policy = policy_environment(policy_path, spec, ReferenceMotion.from_bvh(spec), conditions.to(torch_device),
+                                     ConditionSampler(layout, device=torch_device), device=device, seed=seed)
     recorder = GaitRecorder(env.sim, 0)
     obs = env.reset()
-    activations, phases, joint_q = [], [], []
+    out = {"sim": env.sim, "recorder": recorder, "reference": env.reference, "activations": [], "phases": [],
+           "joint_q": [], "fell_after_s": None}
+    recorder.capture()
     with torch.no_grad():
-        for _ in tqdm(range(int(round(args.seconds / env.control_dt))), desc="simulate (walking)", unit="step"):
-            obs, _, _, _ = env.step(policy.act_inference(obs))
+        for step in tqdm(range(int(round(seconds / env.control_dt))), desc="simulate (walking)", unit="step"):
+            obs, _, done, _ = env.step(policy.act_inference(obs))
+            if bool(done[0]):
+                out["fell_after_s"] = (step + 1) * env.control_dt
+                break
             recorder.capture()
-            activations.append(env.sim.torch("activation")[0].cpu().numpy())
-            joint_q.append(env.sim.torch("joint_q")[0].cpu().numpy())
-            phases.append(float(env.phase[0]) % 1.0)
-    return env.sim, recorder, activations, phases, joint_q, env.reference
+            # Copies: on the CPU, .cpu().numpy() would alias the simulator's live buffers.
+            out["activations"].append(env.sim.torch("activation")[0].cpu().numpy().copy())
+            out["joint_q"].append(env.sim.torch("joint_q")[0].cpu().numpy().copy())
+            out["phases"].append(float(env.phase[0]) % 1.0)
+    out["walked_s"] = len(out["phases"]) * env.control_dt
+    return out
 
 
-def _plot_simulated_angles(spec, reference, joint_q: np.ndarray, phases: np.ndarray, path: str) -> None:
-    """PNG: agent 0's right-leg sagittal angles over the gait cycle (from its heel strike) against the band."""
-    from .gait.angles import CYCLE_POINTS, plot_sagittal, sagittal_angles
+def _simulated_curves(spec, reference, joint_q: np.ndarray, phases: np.ndarray, side: str) -> dict:
+    """Sagittal angles [51] of one leg binned by gait-cycle phase from its heel strike (NaN where unvisited)."""
+    from .gait.angles import CYCLE_POINTS, SAGITTAL, sagittal_angles
 
-    cycle = (phases - reference.heel_strike_phase(spec, "R")) % 1.0
+    if len(phases) == 0:
+        return {joint: np.full(CYCLE_POINTS, np.nan) for joint in SAGITTAL}
+    cycle = (phases - reference.heel_strike_phase(spec, side)) % 1.0
     bins = np.clip(np.round(cycle * (CYCLE_POINTS - 1)).astype(int), 0, CYCLE_POINTS - 1)
-    curves = {}
-    for joint, values in sagittal_angles(spec, joint_q, "R").items():
-        curves[joint] = np.array([values[bins == i].mean() if np.any(bins == i) else np.nan
-                                  for i in range(CYCLE_POINTS)])
-    plot_sagittal({"simulated agent 0 (right leg)": curves}, path, title="gaitwarp simulate")
+    return {joint: np.array([values[bins == i].mean() if np.any(bins == i) else np.nan for i in range(CYCLE_POINTS)])
+            for joint, values in sagittal_angles(spec, joint_q, side).items()}
 
 
 def _plot_activations(spec, activations: np.ndarray, phases: np.ndarray, path: str) -> None:
@@ -251,7 +271,28 @@ def _plot_activations(spec, activations: np.ndarray, phases: np.ndarray, path: s
     os.replace(path + ".tmp.png", path)
 
 
-@subcommand("demo", "the shipped real trial: import, reference walk at its stride and cadence, plots and USD")
+DEMO_WALK_SECONDS = 4.0
+"""Simulated time of the demo's walk with the shipped policy (about 30 s on 2 CPU cores)."""
+
+
+def _demo_walk(spec, gait, side: str, device) -> dict:
+    """The shipped policy walking a healthy model at the trial's stride and cadence (clipped to the
+    conditions' range): agent 0's recording, its sagittal curves and how long it walked."""
+    import torch
+
+    from .sim.conditions import ConditionLayout, Conditions
+
+    layout = ConditionLayout.from_spec(spec)
+    conditions = Conditions.healthy(layout, 1, torch.device("cpu"))
+    for i, value in enumerate((gait.stride, gait.cadence)):
+        conditions.gait[:, i] = float(np.clip(value, layout.lower["gait"][i], layout.upper["gait"][i]))
+    walk = _walk(spec, layout, str(SHIPPED_POLICY), conditions, DEMO_WALK_SECONDS, device, seed=0)
+    curves = _simulated_curves(spec, walk["reference"], np.array(walk["joint_q"]), np.array(walk["phases"]), side)
+    return {"recording": walk["recorder"].recording(fps=30.0, name="simulated"), "curves": curves,
+            "walked_s": walk["walked_s"], "fell_after_s": walk["fell_after_s"]}
+
+
+@subcommand("demo", "the shipped real trial: import, simulate it with the shipped policy, compare, plots and USD")
 @_options(lambda p: (p.add_argument("--out", default="out/demo"), p.add_argument("--device", default="cpu")))
 def cmd_demo(args) -> None:
     from .export import GaitRecording, write_gait_usd
@@ -267,22 +308,31 @@ def cmd_demo(args) -> None:
     walk = _reference_curves(spec, reference, gait.stride, gait.cadence, side)
     curves = {f"real trial ({gait.start_foot} leg)": trial,
               f"reference walk at stride {gait.stride:.2f}, cadence {gait.cadence:.2f}": walk}
-    if SHIPPED_POLICY.exists():
-        print(f"a trained policy is shipped at {SHIPPED_POLICY}: simulate it with scripts/eval_policy.py")
+    simulated = _demo_walk(spec, gait, side, args.device) if SHIPPED_POLICY.exists() else None
+    if simulated is None:
+        print("no trained walking policy is shipped (scripts/train_policy.py trains one): the walk compared is "
+              "the reference cycle at the trial's stride and cadence")
     else:
-        print("no trained walking policy is shipped yet (scripts/train_policy.py trains one): the simulated "
-              "walk is the reference cycle at the trial's stride and cadence")
+        label = (f"simulated, shipped policy ({simulated['walked_s']:.1f} s"
+                 + (", then fell)" if simulated["fell_after_s"] is not None else ")"))
+        curves[label] = simulated["curves"]
     os.makedirs(args.out, exist_ok=True)
     plot_sagittal(curves, os.path.join(args.out, "joint_angles.png"), title="gaitwarp demo")
     fps = 1.0 / float(np.median(np.diff(gait.frame_time)))
     recordings = [GaitRecording.from_joint_q(spec, gait.joint_q, fps, name="trial"),
                   _reference_recording(spec, gait.stride, gait.cadence, 2)]
+    if simulated is not None:
+        recordings.append(simulated["recording"])
     write_gait_usd(os.path.join(args.out, "walks.usda"), spec, recordings)
     comparison = {j: float(np.sqrt(np.mean((trial[j] - walk[j]) ** 2))) for j in trial}
     report = {"stride": gait.stride, "cadence": gait.cadence, "skeleton_scales": gait.skeleton_scales,
               "joint_rms_difference_deg": comparison,
               "normative_band_fraction": {"trial": {j: band_fraction(c, j) for j, c in trial.items()},
                                           "reference": {j: band_fraction(c, j) for j, c in walk.items()}},
+              "simulated": None if simulated is None else {
+                  "policy": os.path.relpath(SHIPPED_POLICY, REPO), "walked_s": simulated["walked_s"],
+                  "fell_after_s": simulated["fell_after_s"],
+                  "normative_band_fraction": {j: band_fraction(c, j) for j, c in simulated["curves"].items()}},
               "seconds": time.perf_counter() - start}
     with open(os.path.join(args.out, "demo.json"), "w") as f:
         json.dump(report, f, indent=2)

@@ -38,24 +38,28 @@ GRID = (0.75, 1.0, 1.25)
 
 
 def rollout(env: GaitEnv, policy: ActorCritic, seconds: float, angle_dofs: dict[str, int]):
-    """Runs every agent for ``seconds``; returns fallen [A], forward speed [A] and (phase, angles) samples."""
+    """Runs every agent for ``seconds``; returns fallen [A], time to the first fall [s] (``seconds`` if none)
+    [A], forward speed [A] and (phase, angles) samples."""
     steps = int(round(seconds / env.control_dt))
     obs = env.reset()
     fallen = torch.zeros(env.num_envs, dtype=torch.bool, device=env.device)
+    time_to_fall = torch.full((env.num_envs,), seconds, device=env.device)
     distance = torch.zeros(env.num_envs, device=env.device)
     phases, angles = [], []
     with torch.no_grad():
-        for _ in range(steps):
+        for step in range(steps):
             before = env.sim.torch("body_q")[:, 0, 2].clone()
             obs, _, done, extras = env.step(policy.act_inference(obs))
             fell = done & ~extras["time_outs"]
             # Distance walked by agents that have not fallen yet (a fall restarts the agent).
             distance += torch.where(fallen | done, torch.zeros_like(before), env.sim.torch("body_q")[:, 0, 2] - before)
+            time_to_fall = torch.where(fell & ~fallen, (step + 1) * env.control_dt, time_to_fall)
             fallen |= fell
             q = env.sim.torch("joint_q")
             phases.append((env.phase % 1.0).cpu().numpy())
-            angles.append({k: q[:, c].cpu().numpy() for k, c in angle_dofs.items()})
-    return fallen.cpu().numpy(), (distance / seconds).cpu().numpy(), phases, angles
+            # Copies: on the CPU, .cpu().numpy() would alias the simulator's live buffer.
+            angles.append({k: q[:, c].cpu().numpy().copy() for k, c in angle_dofs.items()})
+    return fallen.cpu().numpy(), time_to_fall.cpu().numpy(), (distance / seconds).cpu().numpy(), phases, angles
 
 
 def main(argv=None):
@@ -82,11 +86,11 @@ def main(argv=None):
     joint_coords = sagittal_coordinates(spec, "R")
 
     env, policy = policy_environment(args.policy, spec, reference, healthy, sampler, device=device.alias)
-    fallen_h, speed_h, phases, angles = rollout(env, policy, args.seconds, joint_coords)
+    fallen_h, fall_time_h, speed_h, phases, angles = rollout(env, policy, args.seconds, joint_coords)
     target_h = env.target_speed().cpu().numpy()
     full = sampler.sample(count, torch.Generator(device=torch_device).manual_seed(7), level=1.0)
     env_full, _ = policy_environment(args.policy, spec, reference, full, sampler, device=device.alias)
-    fallen_f, _, _, _ = rollout(env_full, policy, args.seconds, joint_coords)
+    fallen_f, fall_time_f, _, _, _ = rollout(env_full, policy, args.seconds, joint_coords)
 
     # Joint angles of the healthy reference gait (stride = cadence = 1), binned by phase into 51 points.
     centre = (grid[:, 0] == 1.0) & (grid[:, 1] == 1.0)
@@ -110,6 +114,8 @@ def main(argv=None):
         "command": "python scripts/eval_policy.py " + " ".join(argv if argv is not None else sys.argv[1:]),
         "device": device.alias, "seconds": args.seconds, "agents": count,
         "healthy_fall_rate": float(fallen_h.mean()), "full_range_fall_rate": float(fallen_f.mean()),
+        "healthy_mean_time_to_fall_s": float(fall_time_h.mean()),
+        "full_range_mean_time_to_fall_s": float(fall_time_f.mean()),
         "speed_rel_error": speed_error, "normative_band_fraction": fractions,
         "healthy_joint_angles_deg": report_angles,
         "mean_activation": float(env.sim.torch("activation").mean()),

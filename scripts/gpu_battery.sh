@@ -7,8 +7,8 @@
 # Results land under $OUT (or out/gpu). The first run on a fresh machine also compiles the kernels (~2 min).
 # Training resumes across calls (in /tmp/gwrun while the machine stays warm) and across machines: the
 # checkpoint comes back split into 15 MB parts (run/ckpt.part.*, as device results are at most 16 MB a
-# file); copy them into runs/gait/ here and name that folder in the next call's carry, and the train step
-# joins them before resuming on a fresh machine.
+# file); copy them into runs/gait/ here. On a fresh machine the train step resumes from them if a call
+# carried them (see the step), else from the shipped policy's weights (assets/policy/policy.pt).
 set -u
 out=${OUT:-out/gpu}
 mkdir -p "$out"
@@ -19,15 +19,20 @@ case "$step" in
   recondition) python3 scripts/profile_recondition.py --device cuda:0 --agents 8192 --count 4096 --reps 3 ;;
   bench) python3 scripts/bench_sim.py --device cuda:0 --agents 1024 4096 8192 16384 --reps 10 --peer --check --out "$out" ;;
   train)
-    # The run lives in /tmp/gwrun, which outlasts a call while the machine stays warm; a fresh machine
-    # starts from the parts in runs/gait/ (if carried), else from scratch.
+    # The run lives in /tmp/gwrun, which outlasts a call while the machine stays warm. A fresh machine
+    # resumes from the checkpoint parts in runs/gait/ if a call carried them there (39 MB: a call of its
+    # own, e.g. carry runs/gait and `mkdir -p /tmp/gwrun && cat runs/gait/ckpt.part.* >
+    # /tmp/gwrun/checkpoint.pt`), else starts from the shipped policy's weights.
     run=/tmp/gwrun
     mkdir -p "$run" "$out/run"
     if [ ! -f "$run/checkpoint.pt" ] && ls runs/gait/ckpt.part.* >/dev/null 2>&1; then
       cat runs/gait/ckpt.part.* > "$run/checkpoint.pt"
       cp runs/gait/log.csv "$run/" 2>/dev/null || true
     fi
-    python3 scripts/train_policy.py --device cuda:0 --envs "${3:-4096}" --minutes "${2:-6}" --run "$run" --no-progress
+    init=()
+    [ -f assets/policy/policy.pt ] && init=(--init-from assets/policy/policy.pt)
+    python3 scripts/train_policy.py --device cuda:0 --envs "${3:-4096}" --minutes "${2:-6}" --run "$run" \
+      --no-progress "${init[@]}"
     cp "$run/policy.pt" "$run/log.csv" "$out/run/"
     split -b 15m "$run/checkpoint.pt" "$out/run/ckpt.part." ;;
   *) echo "unknown step $step (check|recondition|bench|train)"; exit 2 ;;

@@ -8,7 +8,8 @@ the same rollouts (Generative GaitNet); a fresh run first fits the muscle networ
 the reference cycle (``--muscle-warmup``, :meth:`GaitEnv.reference_tuples`). Anatomies start healthy and
 widen to the full condition range over ``--curriculum-iterations``. Every chunk ends with an atomic checkpoint ``<run>/checkpoint.pt``
 (everything needed to resume) and a small ``<run>/policy.pt`` (policy + normaliser + muscle network,
-what the demo and the data generation load); metrics go to ``<run>/log.csv``.
+what the demo and the data generation load, and what ``--init-from`` starts a new run from when the full
+checkpoint is not at hand); metrics go to ``<run>/log.csv``.
 """
 
 from __future__ import annotations
@@ -23,10 +24,11 @@ import warp as wp
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
 
-from gaitwarp.learn.policy_io import save_policy  # noqa: E402
+from gaitwarp.learn.checkpoint import load_checkpoint  # noqa: E402
+from gaitwarp.learn.policy_io import load_muscle_network, load_policy, save_policy  # noqa: E402
 from gaitwarp.learn.muscle_net import MuscleCoordinationNetwork  # noqa: E402
 from gaitwarp.learn.muscle_training import MuscleNetworkTrainer, MuscleTrainingConfig  # noqa: E402
-from gaitwarp.learn.ppo import Trainer, TrainerConfig  # noqa: E402
+from gaitwarp.learn.ppo import ActorCritic, ActorCriticConfig, Trainer, TrainerConfig  # noqa: E402
 from gaitwarp.learn.samplers import ConditionSampler, SamplingMode  # noqa: E402
 from gaitwarp.sim.conditions import ConditionLayout  # noqa: E402
 from gaitwarp.sim.gait_env import GaitEnv, GaitEnvConfig  # noqa: E402
@@ -63,6 +65,22 @@ class _MuscleUpdate:
         log.update(self.muscle_trainer.train(self.generator))
 
 
+def export_policy(checkpoint_path: str, policy_path: str) -> None:
+    """Writes the small ``policy.pt`` (:func:`save_policy`) from a training checkpoint."""
+    state = load_checkpoint(checkpoint_path, map_location="cpu")
+    policy_config = state["config"]["policy"]
+    actor_critic_state = state["actor_critic"]
+    num_obs, num_actions = state["obs"].shape[1], actor_critic_state["log_std"].shape[0]
+    actor_critic = ActorCritic(num_obs, num_actions, ActorCriticConfig(**{
+        k: tuple(v) if isinstance(v, list) else v for k, v in policy_config.items()}))
+    actor_critic.load_state_dict(actor_critic_state)
+    network_state = state["extra"]["muscle_trainer"]["network"]
+    network = load_muscle_network({"muscle_network": network_state}, "cpu")
+    save_policy(policy_path, actor_critic, policy_config, network, num_obs, num_actions,
+                iteration=state["iteration"], curriculum_level=state["extra"]["curriculum"]["level"],
+                env_config=vars(GaitEnvConfig()))
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--device", default=None, help="Warp device (cuda:0, cpu)")
@@ -80,10 +98,19 @@ def main(argv=None):
                         help="KL target of the adaptive learning rate (rsl_rl's schedule); 0 keeps it fixed")
     parser.add_argument("--init-log-std", type=float, default=0.0,
                         help="initial log std of the actions (0: std 1 = 0.04 rad of residual, as Generative GaitNet)")
+    parser.add_argument("--init-from", default=None,
+                        help="a policy.pt export to start a new run from (e.g. assets/policy/policy.pt), when "
+                             "<run> has no checkpoint yet")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--no-progress", action="store_true")
+    parser.add_argument("--export-only", action="store_true", help="only write <run>/policy.pt from its checkpoint")
     args = parser.parse_args(argv)
     os.makedirs(args.run, exist_ok=True)
+    checkpoint = os.path.join(args.run, "checkpoint.pt")
+    if args.export_only:
+        export_policy(checkpoint, os.path.join(args.run, "policy.pt"))
+        print(f"wrote {os.path.join(args.run, 'policy.pt')} from {checkpoint}")
+        return
 
     spec = load_usd_asset()
     reference = ReferenceMotion.from_bvh(spec)
@@ -102,8 +129,8 @@ def main(argv=None):
     env.muscle_tuple_sink = muscle_trainer.add
     curriculum = _Curriculum(env, args.curriculum_iterations)
     generator = torch.Generator().manual_seed(args.seed)
-    checkpoint = os.path.join(args.run, "checkpoint.pt")
-    if not os.path.exists(checkpoint) and args.muscle_warmup:
+    fresh = not os.path.exists(checkpoint)
+    if fresh and args.init_from is None and args.muscle_warmup:
         log = muscle_trainer.warm_start(env.reference_tuples, args.muscle_warmup, generator=generator,
                                         progress=not args.no_progress)
         print(f"muscle network warm start: torque error {log['muscle_torque_rms_Nm']:.1f} N m RMS", flush=True)
@@ -112,15 +139,22 @@ def main(argv=None):
         "algorithm": {"learning_rate": args.learning_rate, "desired_kl": args.desired_kl or None}}), seed=args.seed,
                       callbacks=[_MuscleUpdate(muscle_trainer, generator), curriculum],
                       extra_state={"muscle_trainer": muscle_trainer, "curriculum": curriculum})
-    if os.path.exists(checkpoint):
+    if not fresh:
         trainer.load(checkpoint, reset_env=True)
         print(f"resumed from {checkpoint} at iteration {trainer.iteration}", flush=True)
+    elif args.init_from is not None:
+        # Weights only: the optimisers' moments, the RNG streams and the muscle tuples start afresh.
+        payload = load_checkpoint(args.init_from, map_location="cpu")
+        trainer.actor_critic.load_state_dict(load_policy(payload, args.init_from, env.num_obs, env.num_actions,
+                                                         torch_device).state_dict())
+        network.load_state_dict(load_muscle_network(payload, torch_device).state_dict())
+        trainer.iteration = int(payload["iteration"])
+        env.curriculum_level = float(payload["curriculum_level"])
+        print(f"started from the weights of {args.init_from} (iteration {trainer.iteration})", flush=True)
     trainer.learn(10 ** 9, time_budget_s=60.0 * args.minutes, log_path=os.path.join(args.run, "log.csv"),
                   checkpoint_path=checkpoint, checkpoint_every=25, progress=not args.no_progress)
-    save_policy(os.path.join(args.run, "policy.pt"), trainer.actor_critic, trainer.cfg.to_dict()["policy"], network,
-                env.num_obs, env.num_actions, iteration=trainer.iteration, env_config=vars(env.config))
+    export_policy(checkpoint, os.path.join(args.run, "policy.pt"))
     print(f"iteration {trainer.iteration}, {trainer.env_steps} env steps; wrote {checkpoint} and policy.pt", flush=True)
-
 
 if __name__ == "__main__":
     main()

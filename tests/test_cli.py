@@ -35,7 +35,12 @@ def test_demo_writes_plots_usd_and_report(tmp_path):
     assert all(v < 20.0 for v in report["joint_rms_difference_deg"].values())
     stage = Usd.Stage.Open(str(tmp_path / "walks.usda"))
     skeletons = [p for p in stage.Traverse() if p.IsA(UsdSkel.Skeleton)]
-    assert len(skeletons) == 2  # the real trial and the reference walk side by side
+    # The real trial, the reference walk and the shipped policy's simulated walk side by side.
+    assert len(skeletons) == 3
+    simulated = report["simulated"]
+    assert simulated["policy"] == "assets/policy/policy.pt"
+    assert 0.0 < simulated["walked_s"] <= cli.DEMO_WALK_SECONDS
+    assert set(simulated["normative_band_fraction"]) == {"hip", "knee", "ankle"}
     assert (tmp_path / "joint_angles.png").exists()
 
 

@@ -105,3 +105,42 @@ def test_muscle_regression_realises_the_desired_torque(spec):
     stats = trainer.train(torch.Generator().manual_seed(5))
     after = float(trainer.loss(x)[1].detach())
     assert after < 0.5 * before, (before, after, stats)
+
+
+def test_reachable_bounds_are_attained_and_the_buffer_clips_to_them(spec):
+    """Per DoF the bounds equal J^T A a / s for the activation pattern that attains them (brute force per
+    DoF); rows enter the buffer with targets clipped to them, targets inside are kept as they are."""
+    from gaitwarp.learn.muscle_training import (MuscleNetworkTrainer, MuscleTrainingConfig, muscle_torque_error,
+                                                reachable_torque_bounds)
+
+    sim = Simulator(build_model(spec, 2, device="cpu"))
+    lay = sim.msm.moment_arm_layout
+    net = MuscleCoordinationNetwork(network_input_size(lay), spec.muscle_count, hidden=(8,))
+    ctl = MuscleNetworkController(sim, net)
+    sim.step(controller=ctl)
+    x = wp.to_torch(ctl.network_input).clone()
+    N = lay.entry_dof.shape[0]
+    entry_muscle, entry_dof = torch.as_tensor(lay.entry_muscle).long(), torch.as_tensor(lay.entry_dof).long()
+    low, high = reachable_torque_bounds(x, entry_dof, 50)
+    target_free = x.clone()
+    target_free[:, N:] = 0.0
+    for d in (6, 9, 10, 24):  # right hip, knee and ankle flexion, spine
+        on_d = entry_dof == d
+        for bound, sign in ((high, 1.0), (low, -1.0)):
+            a = torch.zeros((2, spec.muscle_count))
+            for row in range(2):
+                pulling = entry_muscle[on_d & (sign * x[row, :N] > 0)]
+                a[row, pulling] = 1.0
+            torque = muscle_torque_error(target_free, a, entry_muscle, entry_dof, 50)[:, d - 6]
+            torch.testing.assert_close(torque, bound[:, d - 6])
+    assert (high[:, 10 - 6] > 0).all() and (low[:, 10 - 6] < 0).all()  # the ankle has muscles both ways
+    trainer = MuscleNetworkTrainer(net, lay.entry_muscle, lay.entry_dof, spec.dof_count, MuscleTrainingConfig(capacity=4))
+    rows = x.clone()
+    rows[0, N:] = 10.0 * high[0]  # far beyond reach (where high > 0)
+    rows[1, N:] = 0.5 * (low[1] + high[1])  # inside
+    trainer.add(rows)
+    stored = trainer.buffer[:2]
+    positive = high[0] > 0
+    torch.testing.assert_close(stored[0, N:][positive], high[0][positive])
+    torch.testing.assert_close(stored[1, N:], rows[1, N:])
+    torch.testing.assert_close(stored[:, :N], rows[:, :N])

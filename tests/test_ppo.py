@@ -1,6 +1,7 @@
 """PPO pieces against hand-computed targets, an end-to-end toy task, and bit-exact checkpoint resume (CPU)."""
 
 import csv
+import dataclasses
 import math
 import random
 
@@ -459,3 +460,35 @@ def test_env_shape_errors_and_nan_guard():
 
     with pytest.raises(ValueError, match=r"non-finite observations in envs \[3\] \(columns \[1\]\)"):
         Trainer(NanEnv(), {**TOY_CONFIG, "check_nan": True}).collect()
+
+
+def test_policy_export_is_small_and_reloads_policy_value_and_muscles(tmp_path):
+    """The export stores weight matrices in float16: the full-size nets fit in 5 MB, the reloaded policy's
+    mean actions and values agree with the trained ones to 1e-3 of their scale, the normaliser exactly."""
+    from gaitwarp.learn.muscle_net import MuscleCoordinationNetwork
+    from gaitwarp.learn.policy_io import load_muscle_network, load_policy, save_policy
+
+    torch.manual_seed(0)
+    num_obs, num_actions = 676, 51
+    ac = ActorCritic(num_obs, num_actions, ActorCriticConfig(actor_output_gain=1.0))
+    ac.update_normalization(3.0 + 2.0 * torch.randn(500, num_obs))
+    net = MuscleCoordinationNetwork(1280, 304)
+    path = tmp_path / "policy.pt"
+    save_policy(str(path), ac, dataclasses.asdict(ActorCriticConfig(actor_output_gain=1.0)), net, num_obs,
+                num_actions, iteration=7, curriculum_level=0.25)
+    assert path.stat().st_size < 5e6
+    payload = load_checkpoint(str(path))
+    assert payload["iteration"] == 7 and payload["curriculum_level"] == 0.25
+    loaded = load_policy(payload, str(path), num_obs, num_actions, "cpu")
+    obs = 3.0 + 2.0 * torch.randn(64, num_obs)
+    with torch.no_grad():
+        mean, value = ac.act_inference(obs), ac.act(obs)[2]
+        mean2, value2 = loaded.act_inference(obs), loaded.act(obs)[2]
+        x = torch.rand(64, 1280)
+        a, a2 = net(x), load_muscle_network(payload, "cpu")(x)
+    assert float((mean2 - mean).abs().max()) < 1e-3 * float(mean.abs().max())
+    assert float((value2 - value).abs().max()) < 1e-3 * float(value.abs().max())
+    assert float((a2 - a).abs().max()) < 1e-3
+    torch.testing.assert_close(loaded.obs_normalizer.mean, ac.obs_normalizer.mean, rtol=0, atol=0)
+    with pytest.raises(ValueError, match="676 observations .* has 675"):
+        load_policy(payload, str(path), 675, num_actions, "cpu")

@@ -6,6 +6,10 @@ A tuple is one row of the network input x = [J^T A non-zeros, tau_des - J^T P] /
     loss = mean_d ( sum_{e in d} x_e a_{m(e)} - x_{N + d} )^2 + reg * mean(a^2)
 
 i.e. ||J^T A a + J^T P - tau_des||^2 / s^2, with a small L2 on the activations (the metabolic prior).
+
+Rows enter the buffer with their target torque clipped per DoF to what activations in [0, 1] can reach
+(:func:`reachable_torque_bounds`): a falling body's PD torques can ask for several times that, and being
+quadratic such rows would dominate the fit without any activation able to meet them.
 """
 
 from __future__ import annotations
@@ -28,6 +32,19 @@ def muscle_torque_error(x: torch.Tensor, activation: torch.Tensor, entry_muscle:
     torque = torch.zeros((x.shape[0], rotational_dof_count), dtype=x.dtype, device=x.device)
     torque.index_add_(1, entry_dof - 6, per_entry)
     return torque - x[:, entries:]
+
+
+def reachable_torque_bounds(x: torch.Tensor, entry_dof: torch.Tensor, rotational_dof_count: int
+                            ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Lowest and highest J^T A a / s over activations a in [0, 1] on each rotational DoF, [batch, D - 6] each:
+    the sums of the negative and of the positive non-zeros of the DoF's row."""
+    entries = entry_dof.shape[0]
+    jta = x[:, :entries]
+    low = torch.zeros((x.shape[0], rotational_dof_count), dtype=x.dtype, device=x.device)
+    high = torch.zeros_like(low)
+    low.index_add_(1, entry_dof - 6, jta.clamp(max=0.0))
+    high.index_add_(1, entry_dof - 6, jta.clamp(min=0.0))
+    return low, high
 
 
 @dataclasses.dataclass
@@ -71,10 +88,15 @@ class MuscleNetworkTrainer:
         self.optimizer = torch.optim.Adam(network.parameters(), lr=self.config.lr)
 
     def add(self, x: torch.Tensor) -> None:
-        """Appends input rows [batch, N + D - 6] (no host synchronisation)."""
+        """Appends input rows [batch, N + D - 6], their target torques clipped to the reachable range (no host
+        synchronisation)."""
         n = min(x.shape[0], self.config.capacity)
         idx = (torch.arange(n, device=x.device) + self._next) % self.config.capacity
-        self.buffer[idx] = x[:n].detach()
+        rows = x[:n].detach().clone()
+        entries = self.entry_dof.shape[0]
+        low, high = reachable_torque_bounds(rows, self.entry_dof, self.rotational_dof_count)
+        rows[:, entries:] = torch.minimum(torch.maximum(rows[:, entries:], low), high)
+        self.buffer[idx] = rows
         self._next = (self._next + n) % self.config.capacity
         self.size = min(self.size + n, self.config.capacity)
 

@@ -1,4 +1,9 @@
-"""Loading the small inference file that ``scripts/train_policy.py`` exports (policy + muscle network)."""
+"""The small file that ``scripts/train_policy.py`` exports (policy, value, normaliser, muscle network): what
+the demo, the evaluation and the data generation load, and what a new training run can start from.
+
+Weight matrices are stored in float16 (vectors, biases and the normaliser in float32), which keeps the
+file under the repository's 5 MB per file; loading copies them back into float32 modules. The policy's
+actions change by about 1e-3 of their scale (``tests/test_ppo.py``)."""
 
 from __future__ import annotations
 
@@ -23,17 +28,24 @@ def load_policy(payload: dict, path: str, num_obs: int, num_actions: int, device
                          f"the environment has {num_obs} / {num_actions}")
     actor_critic = ActorCritic(num_obs, num_actions, ActorCriticConfig(**{
         k: tuple(v) if isinstance(v, list) else v for k, v in payload["policy_config"].items()}))
-    actor_critic.load_state_dict(payload["policy"], strict=False)
+    actor_critic.load_state_dict(payload["policy"])
     return actor_critic.to(device).eval()
 
 
+def _storage(state: dict) -> dict:
+    """float16 weight matrices, everything else as it is, on the CPU."""
+    return {k: v.detach().cpu().half() if v.is_floating_point() and v.ndim >= 2 else v.detach().cpu()
+            for k, v in state.items()}
+
+
 def save_policy(path: str, actor_critic: ActorCritic, policy_config: dict, network: MuscleCoordinationNetwork,
-                num_obs: int, num_actions: int, *, iteration: int = 0, env_config: dict | None = None) -> None:
-    """Writes the small inference file: the policy (with its observation normaliser, without the critic) and
-    the muscle network, atomically."""
-    policy = {k: v.detach().cpu() for k, v in actor_critic.state_dict().items() if not k.startswith("critic")}
+                num_obs: int, num_actions: int, *, iteration: int = 0, curriculum_level: float = 0.0,
+                env_config: dict | None = None) -> None:
+    """Writes the small file atomically: policy and value with the observation normaliser, the muscle network,
+    the PPO iteration and anatomy curriculum level they were trained to."""
     save_checkpoint(path, {
-        "policy": policy, "policy_config": policy_config,
-        "muscle_network": {k: v.detach().cpu() for k, v in network.state_dict().items()},
-        "num_obs": num_obs, "num_actions": num_actions, "iteration": iteration, "env_config": env_config or {},
+        "policy": _storage(actor_critic.state_dict()), "policy_config": policy_config,
+        "muscle_network": _storage(network.state_dict()),
+        "num_obs": num_obs, "num_actions": num_actions, "iteration": iteration,
+        "curriculum_level": curriculum_level, "env_config": env_config or {},
     })

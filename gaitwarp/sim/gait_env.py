@@ -302,7 +302,12 @@ class GaitEnv(VecEnv):
             reconditioned = self._recondition_ended()
             time_out = time_out | (reconditioned & ~done)
             done = done | reconditioned
-        extras = {"time_outs": time_out, "reward_terms": terms}
+        # Falls per agent and second: the survival measure while episodes are shorter than a re-conditioning
+        # round (then every agent is also truncated once a round, and the trainer's mean episode length
+        # reads half the round whatever the policy does).
+        episode = {"falls_per_agent_s": fallen.float().mean() / self.control_dt,
+                   **{f"reward_{k}": v.mean() for k, v in terms.items()}}
+        extras = {"time_outs": time_out, "reward_terms": terms, "episode": episode}
         return self._observation(), reward, done, extras
 
     def reference_tuples(self, spread: float = 0.3, pose_floor: float = 0.01, velocity_floor: float = 0.1,
