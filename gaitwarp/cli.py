@@ -98,11 +98,7 @@ def cmd_import(args) -> None:
     summary = {"c3d": args.c3d, "stride": gait.stride, "cadence": gait.cadence, "stride_length_m": gait.stride_length,
                "cycle_duration_s": gait.cycle_duration, "skeleton_scales": gait.skeleton_scales,
                "marker_rms_mm": gait.marker_rms_mm, "normative_band_fraction": {j: band_fraction(c, j) for j, c in curves.items()},
-               "simulated": None if simulated is None else {
-                  "policy": os.path.relpath(SHIPPED_POLICY, REPO), "walked_s": simulated["walked_s"],
-                  "fell_after_s": simulated["fell_after_s"],
-                  "normative_band_fraction": {j: band_fraction(c, j) for j, c in simulated["curves"].items()}},
-              "seconds": time.perf_counter() - start}
+               "seconds": time.perf_counter() - start}
     with open(os.path.join(args.out, "gait.json"), "w") as f:
         json.dump(summary, f, indent=2)
     plot_sagittal({f"trial ({gait.start_foot} leg)": curves}, os.path.join(args.out, "joint_angles.png"),

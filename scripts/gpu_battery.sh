@@ -34,6 +34,13 @@ case "$step" in
     python3 scripts/train_policy.py --device cuda:0 --envs "${3:-4096}" --minutes "${2:-6}" --run "$run" \
       --no-progress "${init[@]}"
     cp "$run/policy.pt" "$run/log.csv" "$out/run/"
-    split -b 15m "$run/checkpoint.pt" "$out/run/ckpt.part." ;;
+    split -b 15m "$run/checkpoint.pt" "$out/run/ckpt.part."
+    # The compiled kernels, to carry to the next fresh machine (saves ~95 s of compilation there): copy
+    # warp_cache.tar.xz to .gpu/ here, carry it with the first part, and unpack it in that call with
+    # `mkdir -p ~/.cache && tar -xJf .gpu/warp_cache.tar.xz -C ~/.cache`.
+    cache=$(python3 -c "import warp as wp; wp.config.quiet = True; wp.init(); print(wp.config.kernel_cache_dir)" 2>/dev/null | tail -1)
+    tar -C "$(dirname "$(dirname "$cache")")" -cf - "$(basename "$(dirname "$cache")")/$(basename "$cache")" \
+      | xz -T0 -6 > "$out/warp_cache.tar.xz"
+    [ "$(stat -c %s "$out/warp_cache.tar.xz")" -le 15728640 ] || { echo "kernel cache over 15 MB: not kept"; rm "$out/warp_cache.tar.xz"; } ;;
   *) echo "unknown step $step (check|recondition|bench|train)"; exit 2 ;;
 esac 2>&1 | grep -v '^Module '

@@ -15,6 +15,7 @@ checkpoint is not at hand); metrics go to ``<run>/log.csv``.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import sys
 
@@ -25,10 +26,11 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
 
 from gaitwarp.learn.checkpoint import load_checkpoint  # noqa: E402
-from gaitwarp.learn.policy_io import load_muscle_network, load_policy, save_policy  # noqa: E402
+from gaitwarp.learn.policy_io import (actor_critic_from_config, load_muscle_network, load_policy,  # noqa: E402
+                                     save_policy)
 from gaitwarp.learn.muscle_net import MuscleCoordinationNetwork  # noqa: E402
 from gaitwarp.learn.muscle_training import MuscleNetworkTrainer, MuscleTrainingConfig  # noqa: E402
-from gaitwarp.learn.ppo import ActorCritic, ActorCriticConfig, Trainer, TrainerConfig  # noqa: E402
+from gaitwarp.learn.ppo import Trainer, TrainerConfig  # noqa: E402
 from gaitwarp.learn.samplers import ConditionSampler, SamplingMode  # noqa: E402
 from gaitwarp.sim.conditions import ConditionLayout  # noqa: E402
 from gaitwarp.sim.gait_env import GaitEnv, GaitEnvConfig  # noqa: E402
@@ -55,6 +57,40 @@ class _Curriculum:
         self.env.curriculum_level = float(state["level"])
 
 
+class _EnvOptions:
+    """The env options in the checkpoint: resuming with other ones would train a policy for another task."""
+
+    def __init__(self, config: GaitEnvConfig):
+        self.config = config
+
+    def state_dict(self) -> dict:
+        return dataclasses.asdict(self.config)
+
+    def load_state_dict(self, state: dict) -> None:
+        current = dataclasses.asdict(self.config)
+        differ = {k: (v, current.get(k)) for k, v in state.items() if current.get(k) != v}
+        if differ:
+            raise SystemExit("the checkpoint was trained with other env options (checkpoint, now): "
+                             f"{differ}; pass the same --env options to resume")
+
+
+def env_config_from(options: list[str], base: dict | None = None) -> GaitEnvConfig:
+    """GaitEnvConfig from ``base`` (a saved config, or the defaults) and KEY=VALUE overrides."""
+    values = dict(base or {})
+    defaults = GaitEnvConfig()
+    names = sorted(f.name for f in dataclasses.fields(GaitEnvConfig))
+    for option in options:
+        key, _, value = option.partition("=")
+        if key not in names or not value:
+            raise SystemExit(f"--env {option!r}: expected KEY=VALUE with KEY one of {names}")
+        kind = type(getattr(defaults, key))
+        try:
+            values[key] = kind(value)
+        except ValueError:
+            raise SystemExit(f"--env {option!r}: {key} takes a {kind.__name__}") from None
+    return GaitEnvConfig(**values)
+
+
 class _MuscleUpdate:
     """After each PPO update, fit the muscle network on the tuples gathered during the rollout."""
 
@@ -71,14 +107,13 @@ def export_policy(checkpoint_path: str, policy_path: str) -> None:
     policy_config = state["config"]["policy"]
     actor_critic_state = state["actor_critic"]
     num_obs, num_actions = state["obs"].shape[1], actor_critic_state["log_std"].shape[0]
-    actor_critic = ActorCritic(num_obs, num_actions, ActorCriticConfig(**{
-        k: tuple(v) if isinstance(v, list) else v for k, v in policy_config.items()}))
+    actor_critic = actor_critic_from_config(policy_config, num_obs, num_actions)
     actor_critic.load_state_dict(actor_critic_state)
     network_state = state["extra"]["muscle_trainer"]["network"]
     network = load_muscle_network({"muscle_network": network_state}, "cpu")
     save_policy(policy_path, actor_critic, policy_config, network, num_obs, num_actions,
                 iteration=state["iteration"], curriculum_level=state["extra"]["curriculum"]["level"],
-                env_config=vars(GaitEnvConfig()))
+                env_config=state["extra"]["env_config"])
 
 
 def main(argv=None):
@@ -103,6 +138,8 @@ def main(argv=None):
                              "<run> has no checkpoint yet")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--no-progress", action="store_true")
+    parser.add_argument("--env", action="append", default=[], metavar="KEY=VALUE",
+                        help="GaitEnvConfig option, e.g. --env pd_stiffness_scale=2 (repeatable)")
     parser.add_argument("--export-only", action="store_true", help="only write <run>/policy.pt from its checkpoint")
     args = parser.parse_args(argv)
     os.makedirs(args.run, exist_ok=True)
@@ -122,7 +159,9 @@ def main(argv=None):
     torch_device = wp.device_to_torch(wp.get_device(args.device))
     network.to(torch_device)
     sampler = ConditionSampler(layout, SamplingMode(args.sampling), device=torch_device)
-    env = GaitEnv(spec, args.envs, reference, network, sampler, device=args.device, config=GaitEnvConfig(),
+    init = load_checkpoint(args.init_from, map_location="cpu") if args.init_from else None
+    env_config = env_config_from(args.env, init["env_config"] if init else None)
+    env = GaitEnv(spec, args.envs, reference, network, sampler, device=args.device, config=env_config,
                   seed=args.seed, curriculum_level=0.0)
     muscle_trainer = MuscleNetworkTrainer(network, arm_layout.entry_muscle, arm_layout.entry_dof, spec.dof_count,
                                           MuscleTrainingConfig(capacity=args.muscle_buffer))
@@ -130,7 +169,7 @@ def main(argv=None):
     curriculum = _Curriculum(env, args.curriculum_iterations)
     generator = torch.Generator().manual_seed(args.seed)
     fresh = not os.path.exists(checkpoint)
-    if fresh and args.init_from is None and args.muscle_warmup:
+    if fresh and init is None and args.muscle_warmup:
         log = muscle_trainer.warm_start(env.reference_tuples, args.muscle_warmup, generator=generator,
                                         progress=not args.no_progress)
         print(f"muscle network warm start: torque error {log['muscle_torque_rms_Nm']:.1f} N m RMS", flush=True)
@@ -138,18 +177,18 @@ def main(argv=None):
         "steps_per_env": args.steps_per_env, "policy": {"init_log_std": args.init_log_std},
         "algorithm": {"learning_rate": args.learning_rate, "desired_kl": args.desired_kl or None}}), seed=args.seed,
                       callbacks=[_MuscleUpdate(muscle_trainer, generator), curriculum],
-                      extra_state={"muscle_trainer": muscle_trainer, "curriculum": curriculum})
+                      extra_state={"muscle_trainer": muscle_trainer, "curriculum": curriculum,
+                                   "env_config": _EnvOptions(env_config)})
     if not fresh:
         trainer.load(checkpoint, reset_env=True)
         print(f"resumed from {checkpoint} at iteration {trainer.iteration}", flush=True)
-    elif args.init_from is not None:
+    elif init is not None:
         # Weights only: the optimisers' moments, the RNG streams and the muscle tuples start afresh.
-        payload = load_checkpoint(args.init_from, map_location="cpu")
-        trainer.actor_critic.load_state_dict(load_policy(payload, args.init_from, env.num_obs, env.num_actions,
+        trainer.actor_critic.load_state_dict(load_policy(init, args.init_from, env.num_obs, env.num_actions,
                                                          torch_device).state_dict())
-        network.load_state_dict(load_muscle_network(payload, torch_device).state_dict())
-        trainer.iteration = int(payload["iteration"])
-        env.curriculum_level = float(payload["curriculum_level"])
+        network.load_state_dict(load_muscle_network(init, torch_device).state_dict())
+        trainer.iteration = int(init["iteration"])
+        env.curriculum_level = float(init["curriculum_level"])
         print(f"started from the weights of {args.init_from} (iteration {trainer.iteration})", flush=True)
     trainer.learn(10 ** 9, time_budget_s=60.0 * args.minutes, log_path=os.path.join(args.run, "log.csv"),
                   checkpoint_path=checkpoint, checkpoint_every=25, progress=not args.no_progress)

@@ -84,11 +84,21 @@ def test_train_then_evaluate_from_the_command_line(tmp_path):
     """The ML engineer's path: a (tiny) training chunk, resumed once, then the evaluation report."""
     run = tmp_path / "run"
     args = ["train", "--device", "cpu", "--envs", "2", "--minutes", "0.02", "--steps-per-env", "2",
-            "--muscle-buffer", "100", "--run", str(run), "--no-progress"]
-    cli.main(args)
+            "--muscle-buffer", "100", "--muscle-warmup", "2", "--no-progress", "--env", "pd_stiffness_scale=2"]
+    cli.main(args + ["--run", str(run)])
     first = (run / "log.csv").read_text().count("\n")
-    cli.main(args)  # resumes from the checkpoint and appends
+    cli.main(args + ["--run", str(run)])  # resumes from the checkpoint and appends
     assert (run / "log.csv").read_text().count("\n") > first
+    with pytest.raises(SystemExit, match="other env options.*pd_stiffness_scale"):
+        cli.main(args[:-1] + ["pd_stiffness_scale=3", "--run", str(run)])
+    from gaitwarp.learn.checkpoint import load_checkpoint
+
+    export = load_checkpoint(str(run / "policy.pt"))
+    assert export["env_config"]["pd_stiffness_scale"] == 2.0 and export["iteration"] >= 2
+    # A new run from the exported weights continues their iteration count and env options.
+    cli.main(args[:-2] + ["--init-from", str(run / "policy.pt"), "--run", str(tmp_path / "run2")])
+    second = load_checkpoint(str(tmp_path / "run2" / "policy.pt"))
+    assert second["iteration"] > export["iteration"] and second["env_config"]["pd_stiffness_scale"] == 2.0
     cli.main(["evaluate", "--policy", str(run / "policy.pt"), "--device", "cpu", "--agents", "1", "--seconds", "0.2",
               "--out", str(tmp_path / "reports")])
     report = json.loads((tmp_path / "reports" / "policy_eval.json").read_text())

@@ -21,13 +21,18 @@ def load_muscle_network(payload: dict, device) -> MuscleCoordinationNetwork:
     return network.to(device).eval()
 
 
+def actor_critic_from_config(policy_config: dict, num_obs: int, num_actions: int) -> ActorCritic:
+    """A fresh :class:`ActorCritic` from the plain-dict options a checkpoint or export stores."""
+    return ActorCritic(num_obs, num_actions, ActorCriticConfig(**{
+        k: tuple(v) if isinstance(v, list) else v for k, v in policy_config.items()}))
+
+
 def load_policy(payload: dict, path: str, num_obs: int, num_actions: int, device) -> ActorCritic:
     """The policy (with its observation normaliser) of a ``train_policy.py`` export, checked against the env."""
     if payload["num_obs"] != num_obs or payload["num_actions"] != num_actions:
         raise ValueError(f"{path}: policy for {payload['num_obs']} observations / {payload['num_actions']} actions, "
                          f"the environment has {num_obs} / {num_actions}")
-    actor_critic = ActorCritic(num_obs, num_actions, ActorCriticConfig(**{
-        k: tuple(v) if isinstance(v, list) else v for k, v in payload["policy_config"].items()}))
+    actor_critic = actor_critic_from_config(payload["policy_config"], num_obs, num_actions)
     actor_critic.load_state_dict(payload["policy"])
     return actor_critic.to(device).eval()
 

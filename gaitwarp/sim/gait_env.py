@@ -46,6 +46,10 @@ class GaitEnvConfig:
     """Control steps per episode before a time-out (10 s)."""
     residual_scale: float = 0.04
     """Policy action -> residual PD target [rad]."""
+    action_clip: float = 10.0
+    """Actions are clipped to +-this before scaling (residuals up to +-0.4 rad at the defaults)."""
+    pd_stiffness_scale: float = 1.0
+    """Multiplier of the skeleton file's PD stiffness kp in tau_des (damping follows, sqrt(2 kp))."""
     phase_speed_scale: float = 0.001
     """Policy action -> extra phase per control step [cycles]."""
     pelvis_fall_ratio: float = 0.6
@@ -104,7 +108,7 @@ class GaitEnv(VecEnv):
             # All torch work of the environment on Warp's stream: ordered with the kernels, capturable.
             torch.cuda.set_stream(wp.stream_to_torch(wp.get_stream(self.sim.device)))
         self.network = network
-        self.controller = MuscleNetworkController(self.sim, network)
+        self.controller = MuscleNetworkController(self.sim, network, kp_scale=self.config.pd_stiffness_scale)
         self.num_envs = num_envs
         self.num_actions = self.msm.dof_count - 6 + 1
         self.control_dt = self.config.substeps * self.sim.config.dt
@@ -272,7 +276,7 @@ class GaitEnv(VecEnv):
     def step(self, actions: torch.Tensor):
         """One control step for all agents; returns (obs, rewards [A], dones [A], extras)."""
         cfg = self.config
-        actions = torch.clamp(actions, -10.0, 10.0)
+        actions = torch.clamp(actions, -cfg.action_clip, cfg.action_clip)
         reference_q, _ = self._reference_pose()
         target = reference_q[:, 7:] + cfg.residual_scale * actions[:, :-1]
         wp.to_torch(self.controller.target_q).copy_(target)
@@ -364,11 +368,14 @@ def policy_environment(policy_path: str, spec: MusculoskeletonSpec, reference: R
                        sampler: ConditionSampler, *, device: str | None = None, seed: int = 1
                        ) -> tuple[GaitEnv, ActorCritic]:
     """An environment for running an exported policy (``scripts/train_policy.py``'s ``policy.pt``): its muscle
-    network in the substeps, the given conditions, no time-outs; and the policy, checked against it."""
+    network in the substeps, the env options it was trained with, the given conditions (kept: no
+    re-conditioning rounds), no time-outs; and the policy, checked against it."""
     payload = load_checkpoint(policy_path, map_location="cpu")
     torch_device = wp.device_to_torch(wp.get_device(device))
+    # The options the policy was trained with, but episodes that neither time out nor change anatomy.
+    config = GaitEnvConfig(**{**payload.get("env_config", {}), "horizon": 10 ** 9, "recondition_interval": 10 ** 9})
     env = GaitEnv(spec, conditions.agent_count, reference, load_muscle_network(payload, torch_device), sampler,
-                  device=device, config=GaitEnvConfig(horizon=10 ** 9), seed=seed, conditions=conditions)
+                  device=device, config=config, seed=seed, conditions=conditions)
     return env, load_policy(payload, policy_path, env.num_obs, env.num_actions, torch_device)
 
 
