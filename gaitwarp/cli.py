@@ -186,14 +186,16 @@ def cmd_simulate(args) -> None:
         plot_sagittal({"simulated agent 0 (right leg)": curves}, os.path.join(args.out, "joint_angles.png"),
                       title="gaitwarp simulate")
     pelvis = sim.torch("body_q")[:, 0, 1]
-    print(f"{args.agents} agents, {args.seconds} s: pelvis height {float(pelvis.min()):.3f}-{float(pelvis.max()):.3f} m, "
+    seconds = walk["walked_s"] if walk is not None else args.seconds
+    print(f"{args.agents} agents, {seconds:.2f} s: pelvis height {float(pelvis.min()):.3f}-{float(pelvis.max()):.3f} m, "
           f"diverged {sim.diverged_agents().numel()}; wrote {args.out}")
 
 
 def _walk(spec, layout, policy_path: str, conditions, seconds: float, device, seed: int) -> dict:
     """Rolls out a trained policy until ``seconds`` pass or agent 0 falls (a fall restarts an agent, which a
     recording should not show); returns the simulator, agent 0's recorder, activations, phases and joint_q,
-    the reference and ``fell_after_s`` (None if agent 0 stayed up)."""
+    the reference, ``walked_s`` (the time recorded) and ``fell_after_s`` (the time of the fall, one control
+    step after the last recorded state; None if agent 0 stayed up)."""
     import torch
     from tqdm import tqdm
 
@@ -309,8 +311,9 @@ def cmd_demo(args) -> None:
         print("no trained walking policy is shipped (scripts/train_policy.py trains one): the walk compared is "
               "the reference cycle at the trial's stride and cadence")
     else:
-        label = (f"simulated, shipped policy ({simulated['walked_s']:.1f} s"
-                 + (", then fell)" if simulated["fell_after_s"] is not None else ")"))
+        fell = simulated["fell_after_s"]
+        label = (f"simulated, shipped policy (fell after {fell:.2f} s)" if fell is not None
+                 else f"simulated, shipped policy ({simulated['walked_s']:.1f} s)")
         curves[label] = simulated["curves"]
     os.makedirs(args.out, exist_ok=True)
     plot_sagittal(curves, os.path.join(args.out, "joint_angles.png"), title="gaitwarp demo")

@@ -6,9 +6,10 @@
 Rolls out the deterministic policy for
   healthy   all ratios 1, stride and cadence on a 3 x 3 grid over [0.75, 1.25] (``--agents`` per cell)
   full      anatomies sampled uniformly over the full condition range, stride and cadence too
-for ``--seconds`` of simulated time each, and writes ``reports/policy_eval.json`` (fall rates, relative
-speed error, fraction of the healthy gait cycle inside the normative band of Schwartz et al. 2008 for the
-sagittal hip, knee and ankle angles) and ``reports/policy_joint_angles.png``.
+for ``--seconds`` of simulated time each, and writes ``reports/policy_eval.json`` (fall rates, mean time
+to the first fall with agents that never fall counted at ``--seconds``, relative speed error of the agents
+that did not fall, fraction of the healthy gait cycle inside the normative band of Schwartz et al. 2008
+for the sagittal hip, knee and ankle angles while upright) and ``reports/policy_joint_angles.png``.
 """
 
 from __future__ import annotations
@@ -39,13 +40,14 @@ GRID = (0.75, 1.0, 1.25)
 
 def rollout(env: GaitEnv, policy: ActorCritic, seconds: float, angle_dofs: dict[str, int]):
     """Runs every agent for ``seconds``; returns fallen [A], time to the first fall [s] (``seconds`` if none)
-    [A], forward speed [A] and (phase, angles) samples."""
+    [A], forward speed [A] and per control step the phases, sagittal angles and which agents have not fallen
+    yet."""
     steps = int(round(seconds / env.control_dt))
     obs = env.reset()
     fallen = torch.zeros(env.num_envs, dtype=torch.bool, device=env.device)
     time_to_fall = torch.full((env.num_envs,), seconds, device=env.device)
     distance = torch.zeros(env.num_envs, device=env.device)
-    phases, angles = [], []
+    phases, angles, upright = [], [], []
     with torch.no_grad():
         for step in range(steps):
             before = env.sim.torch("body_q")[:, 0, 2].clone()
@@ -57,9 +59,11 @@ def rollout(env: GaitEnv, policy: ActorCritic, seconds: float, angle_dofs: dict[
             fallen |= fell
             q = env.sim.torch("joint_q")
             phases.append((env.phase % 1.0).cpu().numpy())
+            upright.append((~fallen).cpu().numpy())
             # Copies: on the CPU, .cpu().numpy() would alias the simulator's live buffer.
             angles.append({k: q[:, c].cpu().numpy().copy() for k, c in angle_dofs.items()})
-    return fallen.cpu().numpy(), time_to_fall.cpu().numpy(), (distance / seconds).cpu().numpy(), phases, angles
+    return (fallen.cpu().numpy(), time_to_fall.cpu().numpy(), (distance / seconds).cpu().numpy(), phases, angles,
+            upright)
 
 
 def main(argv=None):
@@ -86,22 +90,22 @@ def main(argv=None):
     joint_coords = sagittal_coordinates(spec, "R")
 
     env, policy = policy_environment(args.policy, spec, reference, healthy, sampler, device=device.alias)
-    fallen_h, fall_time_h, speed_h, phases, angles = rollout(env, policy, args.seconds, joint_coords)
+    fallen_h, fall_time_h, speed_h, phases, angles, upright = rollout(env, policy, args.seconds, joint_coords)
     target_h = env.target_speed().cpu().numpy()
     full = sampler.sample(count, torch.Generator(device=torch_device).manual_seed(7), level=1.0)
     env_full, _ = policy_environment(args.policy, spec, reference, full, sampler, device=device.alias)
-    fallen_f, fall_time_f, _, _, _ = rollout(env_full, policy, args.seconds, joint_coords)
+    fallen_f, fall_time_f, _, _, _, _ = rollout(env_full, policy, args.seconds, joint_coords)
 
-    # Joint angles of the healthy reference gait (stride = cadence = 1), binned by phase into 51 points.
-    centre = (grid[:, 0] == 1.0) & (grid[:, 1] == 1.0)
-    centre = (centre.cpu().numpy()) & ~fallen_h
+    # Joint angles of the healthy gait (stride = cadence = 1) up to each agent's first fall (a fallen agent
+    # restarts), binned by phase into 51 points; a point no upright sample reached is NaN: outside the band.
+    centre = ((grid[:, 0] == 1.0) & (grid[:, 1] == 1.0)).cpu().numpy()
     # Phase 0 of the reference cycle is not a heel strike: the clinical cycle starts at the right heel strike.
     report_angles, fractions = {}, {}
     ph = (np.concatenate(phases) - reference.heel_strike_phase(spec, "R")) % 1.0
     bins = np.clip((ph * 50).round().astype(int), 0, 50)
     for joint, (_, sign, _) in SAGITTAL.items():
         values = np.degrees(sign * np.concatenate([a[joint] for a in angles]))
-        mask = np.tile(centre, len(angles))
+        mask = np.concatenate([centre & up for up in upright])
         mean = np.array([values[mask & (bins == i)].mean() if np.any(mask & (bins == i)) else np.nan for i in range(51)])
         report_angles[joint] = mean.tolist()
         fractions[joint] = band_fraction(mean, joint) if np.isfinite(mean).any() else 0.0

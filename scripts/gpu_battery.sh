@@ -9,11 +9,11 @@
 # checkpoint comes back split into 15 MB parts (run/ckpt.part.*, as device results are at most 16 MB a
 # file); copy them into runs/gait/ here. On a fresh machine the train step resumes from them if a call
 # carried them (see the step), else from the shipped policy's weights (assets/policy/policy.pt).
-set -u
+set -euo pipefail
 out=${OUT:-out/gpu}
 mkdir -p "$out"
 export PYTHONPATH=$PWD:/tmp/site MUJOCO_GL=egl PYTHONUNBUFFERED=1
-step=${1:?usage: gpu_battery.sh check|recondition|bench|train [minutes]}
+step=${1:?usage: gpu_battery.sh check|recondition|bench|train [minutes [agents]]}
 case "$step" in
   check) python3 scripts/check_devices.py --device cuda:0 --out "$out" ;;
   recondition) python3 scripts/profile_recondition.py --device cuda:0 --agents 8192 --count 4096 --reps 3 ;;
@@ -32,15 +32,16 @@ case "$step" in
     init=()
     [ -f assets/policy/policy.pt ] && init=(--init-from assets/policy/policy.pt)
     python3 scripts/train_policy.py --device cuda:0 --envs "${3:-4096}" --minutes "${2:-6}" --run "$run" \
-      --no-progress "${init[@]}"
+      --no-progress ${init[@]+"${init[@]}"}
     cp "$run/policy.pt" "$run/log.csv" "$out/run/"
     split -b 15m "$run/checkpoint.pt" "$out/run/ckpt.part."
     # The compiled kernels, to carry to the next fresh machine (saves ~95 s of compilation there): copy
     # warp_cache.tar.xz to .gpu/ here, carry it with the first part, and unpack it in that call with
     # `mkdir -p ~/.cache && tar -xJf .gpu/warp_cache.tar.xz -C ~/.cache`.
-    cache=$(python3 -c "import warp as wp; wp.config.quiet = True; wp.init(); print(wp.config.kernel_cache_dir)" 2>/dev/null | tail -1)
+    cache=$(python3 -c "import warp as wp; wp.config.quiet = True; wp.init(); print(wp.config.kernel_cache_dir)" 2>/dev/null | tail -1) || true
+    [ -d "$cache" ] || { echo "no Warp kernel cache found: not kept"; exit 0; }
     tar -C "$(dirname "$(dirname "$cache")")" -cf - "$(basename "$(dirname "$cache")")/$(basename "$cache")" \
       | xz -T0 -6 > "$out/warp_cache.tar.xz"
     [ "$(stat -c %s "$out/warp_cache.tar.xz")" -le 15728640 ] || { echo "kernel cache over 15 MB: not kept"; rm "$out/warp_cache.tar.xz"; } ;;
   *) echo "unknown step $step (check|recondition|bench|train)"; exit 2 ;;
-esac 2>&1 | grep -v '^Module '
+esac 2>&1 | { grep -v '^Module ' || true; }

@@ -6,10 +6,11 @@
 PPO updates alternate with regression of the muscle network on the (J^T A, tau_des - J^T P) tuples of
 the same rollouts (Generative GaitNet); a fresh run first fits the muscle network to perturbed states of
 the reference cycle (``--muscle-warmup``, :meth:`GaitEnv.reference_tuples`). Anatomies start healthy and
-widen to the full condition range over ``--curriculum-iterations``. Every chunk ends with an atomic checkpoint ``<run>/checkpoint.pt``
-(everything needed to resume) and a small ``<run>/policy.pt`` (policy + normaliser + muscle network,
-what the demo and the data generation load, and what ``--init-from`` starts a new run from when the full
-checkpoint is not at hand); metrics go to ``<run>/log.csv``.
+widen to the full condition range over ``--curriculum-iterations``. Every chunk ends with an atomic
+checkpoint ``<run>/checkpoint.pt`` (everything needed to resume; a resumed run keeps its env and PPO
+options) and a small ``<run>/policy.pt`` (policy, value, normaliser, muscle network: what the demo and
+the data generation load, and what ``--init-from`` starts a new run from when the full checkpoint is not
+at hand); metrics go to ``<run>/log.csv``.
 """
 
 from __future__ import annotations
@@ -57,6 +58,13 @@ class _Curriculum:
         self.env.curriculum_level = float(state["level"])
 
 
+def _check_same(what: str, saved: dict, now: dict, hint: str) -> None:
+    """Raises, naming each difference, unless ``saved`` and ``now`` agree on every key of either."""
+    differ = {k: (saved.get(k), now.get(k)) for k in sorted(set(saved) | set(now)) if saved.get(k) != now.get(k)}
+    if differ:
+        raise SystemExit(f"the checkpoint was trained with other {what} (checkpoint, now): {differ}; {hint} to resume")
+
+
 class _EnvOptions:
     """The env options in the checkpoint: resuming with other ones would train a policy for another task."""
 
@@ -67,11 +75,7 @@ class _EnvOptions:
         return dataclasses.asdict(self.config)
 
     def load_state_dict(self, state: dict) -> None:
-        current = dataclasses.asdict(self.config)
-        differ = {k: (v, current.get(k)) for k, v in state.items() if current.get(k) != v}
-        if differ:
-            raise SystemExit("the checkpoint was trained with other env options (checkpoint, now): "
-                             f"{differ}; pass the same --env options to resume")
+        _check_same("env options", state, dataclasses.asdict(self.config), "pass the same --env options")
 
 
 def env_config_from(options: list[str], base: dict | None = None) -> GaitEnvConfig:
@@ -159,8 +163,13 @@ def main(argv=None):
     torch_device = wp.device_to_torch(wp.get_device(args.device))
     network.to(torch_device)
     sampler = ConditionSampler(layout, SamplingMode(args.sampling), device=torch_device)
-    init = load_checkpoint(args.init_from, map_location="cpu") if args.init_from else None
-    env_config = env_config_from(args.env, init["env_config"] if init else None)
+    fresh = not os.path.exists(checkpoint)
+    # A resumed run keeps its checkpoint's options (--env may only repeat them); a new one starts from the
+    # defaults or from --init-from's.
+    resumed = None if fresh else load_checkpoint(checkpoint, map_location="cpu")
+    init = load_checkpoint(args.init_from, map_location="cpu") if fresh and args.init_from else None
+    env_config = env_config_from(args.env, resumed["extra"]["env_config"] if resumed
+                                 else init["env_config"] if init else None)
     env = GaitEnv(spec, args.envs, reference, network, sampler, device=args.device, config=env_config,
                   seed=args.seed, curriculum_level=0.0)
     muscle_trainer = MuscleNetworkTrainer(network, arm_layout.entry_muscle, arm_layout.entry_dof, spec.dof_count,
@@ -168,19 +177,23 @@ def main(argv=None):
     env.muscle_tuple_sink = muscle_trainer.add
     curriculum = _Curriculum(env, args.curriculum_iterations)
     generator = torch.Generator().manual_seed(args.seed)
-    fresh = not os.path.exists(checkpoint)
     if fresh and init is None and args.muscle_warmup:
         log = muscle_trainer.warm_start(env.reference_tuples, args.muscle_warmup, generator=generator,
                                         progress=not args.no_progress)
         print(f"muscle network warm start: torque error {log['muscle_torque_rms_Nm']:.1f} N m RMS", flush=True)
-    trainer = Trainer(env, TrainerConfig.from_dict({
+    config = TrainerConfig.from_dict({
         "steps_per_env": args.steps_per_env, "policy": {"init_log_std": args.init_log_std},
-        "algorithm": {"learning_rate": args.learning_rate, "desired_kl": args.desired_kl or None}}), seed=args.seed,
-                      callbacks=[_MuscleUpdate(muscle_trainer, generator), curriculum],
+        "algorithm": {"learning_rate": args.learning_rate, "desired_kl": args.desired_kl or None}})
+    if resumed is not None:
+        _check_same("PPO options", resumed["config"]["algorithm"], config.to_dict()["algorithm"],
+                    "pass the same --learning-rate / --desired-kl")
+        _check_same("rollout length", {"steps_per_env": resumed["config"]["steps_per_env"]},
+                    {"steps_per_env": args.steps_per_env}, "pass the same --steps-per-env")
+    trainer = Trainer(env, config, seed=args.seed, callbacks=[_MuscleUpdate(muscle_trainer, generator), curriculum],
                       extra_state={"muscle_trainer": muscle_trainer, "curriculum": curriculum,
                                    "env_config": _EnvOptions(env_config)})
-    if not fresh:
-        trainer.load(checkpoint, reset_env=True)
+    if resumed is not None:
+        trainer.load_state_dict(resumed, reset_env=True)
         print(f"resumed from {checkpoint} at iteration {trainer.iteration}", flush=True)
     elif init is not None:
         # Weights only: the optimisers' moments, the RNG streams and the muscle tuples start afresh.
@@ -188,7 +201,7 @@ def main(argv=None):
                                                          torch_device).state_dict())
         network.load_state_dict(load_muscle_network(init, torch_device).state_dict())
         trainer.iteration = int(init["iteration"])
-        env.curriculum_level = float(init["curriculum_level"])
+        curriculum(trainer, {})  # the anatomy level of that iteration
         print(f"started from the weights of {args.init_from} (iteration {trainer.iteration})", flush=True)
     trainer.learn(10 ** 9, time_budget_s=60.0 * args.minutes, log_path=os.path.join(args.run, "log.csv"),
                   checkpoint_path=checkpoint, checkpoint_every=25, progress=not args.no_progress)

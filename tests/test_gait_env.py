@@ -165,7 +165,7 @@ def test_muscle_warm_start_lowers_the_torque_error(spec, reference):
     lay = env.msm.moment_arm_layout
     trainer = MuscleNetworkTrainer(env.network, lay.entry_muscle, lay.entry_dof, spec.dof_count,
                                    MuscleTrainingConfig(capacity=64, batch_size=32, epochs=20))
-    held_out = torch.cat([env.reference_tuples() for _ in range(4)])
+    held_out = trainer.clip_to_reach(torch.cat([env.reference_tuples() for _ in range(4)]))
     before = float(trainer.loss(held_out)[1].detach())
     trainer.warm_start(env.reference_tuples, 4, lr=3e-3, generator=torch.Generator().manual_seed(0))
     after = float(trainer.loss(held_out)[1].detach())

@@ -96,13 +96,17 @@ class MuscleNetworkTrainer:
         synchronisation)."""
         n = min(x.shape[0], self.config.capacity)
         idx = (torch.arange(n, device=x.device) + self._next) % self.config.capacity
-        rows = x[:n].detach().clone()
+        self.buffer[idx] = self.clip_to_reach(x[:n])
+        self._next = (self._next + n) % self.config.capacity
+        self.size = min(self.size + n, self.config.capacity)
+
+    def clip_to_reach(self, x: torch.Tensor) -> torch.Tensor:
+        """A copy of input rows [batch, N + D - 6] with each target torque clipped to its reachable range."""
+        rows = x.detach().clone()
         entries = self.entry_dof.shape[0]
         low, high = reachable_torque_bounds(rows, self.entry_dof, self.rotational_dof_count)
         rows[:, entries:] = torch.minimum(torch.maximum(rows[:, entries:], low), high)
-        self.buffer[idx] = rows
-        self._next = (self._next + n) % self.config.capacity
-        self.size = min(self.size + n, self.config.capacity)
+        return rows
 
     def loss(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(total loss, torque error RMS in units of s) of a batch of input rows."""
@@ -136,15 +140,17 @@ class MuscleNetworkTrainer:
         for group in self.optimizer.param_groups:
             group["lr"] = lr
         log: dict[str, float] = {}
-        for _ in tqdm(range(rounds), desc="muscle warm start", disable=not progress):
-            filled = 0
-            while filled < self.config.capacity:
-                rows = sample_rows()
-                self.add(rows)
-                filled += rows.shape[0]
-            log = self.train(generator)
-        for group in self.optimizer.param_groups:
-            group["lr"] = self.config.lr
+        try:
+            for _ in tqdm(range(rounds), desc="muscle warm start", disable=not progress):
+                filled = 0
+                while filled < self.config.capacity:
+                    rows = sample_rows()
+                    self.add(rows)
+                    filled += rows.shape[0]
+                log = self.train(generator)
+        finally:
+            for group in self.optimizer.param_groups:
+                group["lr"] = self.config.lr
         return log
 
     def state_dict(self) -> dict:

@@ -8,6 +8,9 @@ actions change by about 1e-3 of their scale (``tests/test_ppo.py``)."""
 from __future__ import annotations
 
 from .checkpoint import save_checkpoint
+
+POLICY_FORMAT = "gaitwarp.policy/2"
+"""Format tag of the export (2: float16 weights, value net, curriculum level)."""
 from .muscle_net import MuscleCoordinationNetwork
 from .ppo import ActorCritic, ActorCriticConfig
 
@@ -29,6 +32,9 @@ def actor_critic_from_config(policy_config: dict, num_obs: int, num_actions: int
 
 def load_policy(payload: dict, path: str, num_obs: int, num_actions: int, device) -> ActorCritic:
     """The policy (with its observation normaliser) of a ``train_policy.py`` export, checked against the env."""
+    if payload.get("format") != POLICY_FORMAT:
+        raise ValueError(f"{path}: not a {POLICY_FORMAT} export (format {payload.get('format')!r}); write one from "
+                         f"its training checkpoint with scripts/train_policy.py --run <run> --export-only")
     if payload["num_obs"] != num_obs or payload["num_actions"] != num_actions:
         raise ValueError(f"{path}: policy for {payload['num_obs']} observations / {payload['num_actions']} actions, "
                          f"the environment has {num_obs} / {num_actions}")
@@ -49,7 +55,7 @@ def save_policy(path: str, actor_critic: ActorCritic, policy_config: dict, netwo
     """Writes the small file atomically: policy and value with the observation normaliser, the muscle network,
     the PPO iteration and anatomy curriculum level they were trained to."""
     save_checkpoint(path, {
-        "policy": _storage(actor_critic.state_dict()), "policy_config": policy_config,
+        "format": POLICY_FORMAT, "policy": _storage(actor_critic.state_dict()), "policy_config": policy_config,
         "muscle_network": _storage(network.state_dict()),
         "num_obs": num_obs, "num_actions": num_actions, "iteration": iteration,
         "curriculum_level": curriculum_level, "env_config": env_config or {},
