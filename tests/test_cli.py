@@ -105,3 +105,19 @@ def test_train_then_evaluate_from_the_command_line(tmp_path):
     for key in ("healthy_fall_rate", "full_range_fall_rate", "speed_rel_error", "normative_band_fraction", "checkpoint"):
         assert key in report
     assert set(report["normative_band_fraction"]) == {"hip", "knee", "ankle", "mean"}
+
+
+def test_diagnose_policy_compares_the_shipped_policy_with_zero_residuals(capsys):
+    """scripts/diagnose_policy.py on the shipped policy: times upright within the run, actions measured."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("diagnose_policy", cli.REPO / "scripts" / "diagnose_policy.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    module.main(["--policy", str(cli.SHIPPED_POLICY), "--device", "cpu", "--agents", "2", "--seconds", "0.2"])
+    out = capsys.readouterr().out
+    report = json.loads(out[out.index("{"):out.rindex("}") + 1])
+    for key in ("policy_mean_upright_s", "zero_residuals_mean_upright_s"):
+        assert 0.0 <= report[key] <= 0.2 + 1e-6
+    assert report["mean_abs_action"] > 0.0
+    assert report["mean_abs_residual_rad"] == pytest.approx(0.04 * report["mean_abs_action"])

@@ -1,0 +1,83 @@
+"""How much of a policy's time upright its residuals earn: the policy against zero residuals (its own muscle
+network either way), and the size of its actions.
+
+    python scripts/diagnose_policy.py --policy assets/policy/policy.pt --device cpu --agents 24 --seconds 2
+
+Healthy agents start from random phases of the reference cycle; each runs until its first fall or
+``--seconds``. A policy that has learned to balance keeps agents up much longer than zero residuals
+(the PD targets then follow the reference cycle exactly); one that has not yet uses small actions
+(|action| x residual_scale is the residual in rad). Prints one JSON object.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+import torch
+import warp as wp
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, REPO)
+
+from gaitwarp.learn.samplers import ConditionSampler  # noqa: E402
+from gaitwarp.sim.conditions import ConditionLayout, Conditions  # noqa: E402
+from gaitwarp.sim.gait_env import policy_environment  # noqa: E402
+from gaitwarp.sim.reference_motion import ReferenceMotion  # noqa: E402
+from gaitwarp.sim.usd_asset import load_usd_asset  # noqa: E402
+
+
+def upright_steps(env, act, steps: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Control steps each agent stays up before its first fall [A], and the mean |action| per action
+    dimension over the agents still up [actions]."""
+    obs = env.reset()
+    up = torch.ones(env.num_envs, dtype=torch.bool, device=env.device)
+    count = torch.zeros(env.num_envs, device=env.device)
+    magnitude = torch.zeros(env.num_actions, device=env.device)
+    samples = torch.zeros((), device=env.device)
+    with torch.no_grad():
+        for _ in range(steps):
+            actions = act(obs)
+            magnitude += (actions.abs() * up[:, None]).sum(0)
+            samples += up.sum()
+            obs, _, done, _ = env.step(actions)
+            up &= ~done
+            count += up
+    return count, magnitude / samples.clamp(min=1)
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--policy", required=True, help="policy.pt written by scripts/train_policy.py")
+    parser.add_argument("--device", default=None)
+    parser.add_argument("--agents", type=int, default=24)
+    parser.add_argument("--seconds", type=float, default=2.0)
+    args = parser.parse_args(argv)
+    if not os.path.isfile(args.policy):
+        parser.error(f"--policy {args.policy!r}: file not found")
+    spec = load_usd_asset()
+    reference = ReferenceMotion.from_bvh(spec)
+    layout = ConditionLayout.from_spec(spec)
+    torch_device = wp.device_to_torch(wp.get_device(args.device))
+    report = {"policy": os.path.relpath(os.path.abspath(args.policy), REPO), "agents": args.agents}
+    for name in ("policy", "zero_residuals"):
+        # The same seed: both start from the same phases.
+        env, policy = policy_environment(args.policy, spec, reference,
+                                         Conditions.healthy(layout, args.agents, torch_device),
+                                         ConditionSampler(layout, device=torch_device), device=args.device)
+        steps = int(round(args.seconds / env.control_dt))
+        act = policy.act_inference if name == "policy" else (lambda obs: torch.zeros(
+            (obs.shape[0], env.num_actions), device=obs.device))
+        count, magnitude = upright_steps(env, act, steps)
+        report[f"{name}_mean_upright_s"] = float(count.mean()) * env.control_dt
+        if name == "policy":
+            report["mean_abs_action"] = float(magnitude[:-1].mean())
+            report["max_mean_abs_action"] = float(magnitude[:-1].max())
+            report["mean_abs_residual_rad"] = float(magnitude[:-1].mean()) * env.config.residual_scale
+    print(json.dumps(report, indent=1))
+
+
+if __name__ == "__main__":
+    main()
