@@ -232,15 +232,10 @@ def _walk(spec, layout, policy_path: str, conditions, seconds: float, device, se
 
 
 def _simulated_curves(spec, reference, joint_q: np.ndarray, phases: np.ndarray, side: str) -> dict:
-    """Sagittal angles [51] of one leg binned by gait-cycle phase from its heel strike (NaN where unvisited)."""
-    from .gait.angles import CYCLE_POINTS, SAGITTAL, sagittal_angles
+    """Sagittal angles [51] of one leg from samples at reference-cycle phases, from that leg's heel strike."""
+    from .gait.angles import phase_binned_angles
 
-    if len(phases) == 0:
-        return {joint: np.full(CYCLE_POINTS, np.nan) for joint in SAGITTAL}
-    cycle = (phases - reference.heel_strike_phase(spec, side)) % 1.0
-    bins = np.clip(np.round(cycle * (CYCLE_POINTS - 1)).astype(int), 0, CYCLE_POINTS - 1)
-    return {joint: np.array([values[bins == i].mean() if np.any(bins == i) else np.nan for i in range(CYCLE_POINTS)])
-            for joint, values in sagittal_angles(spec, joint_q, side).items()}
+    return phase_binned_angles(spec, joint_q, (phases - reference.heel_strike_phase(spec, side)) % 1.0, side)
 
 
 def _plot_activations(spec, activations: np.ndarray, phases: np.ndarray, path: str) -> None:

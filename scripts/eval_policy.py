@@ -27,7 +27,7 @@ import warp as wp
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
 
-from gaitwarp.gait.angles import SAGITTAL, band_fraction, plot_sagittal, sagittal_coordinates  # noqa: E402
+from gaitwarp.gait.angles import SAGITTAL, band_fraction, phase_binned_angles, plot_sagittal  # noqa: E402
 from gaitwarp.learn.ppo import ActorCritic  # noqa: E402
 from gaitwarp.learn.samplers import ConditionSampler  # noqa: E402
 from gaitwarp.sim.conditions import ConditionLayout, Conditions  # noqa: E402
@@ -38,16 +38,16 @@ from gaitwarp.sim.usd_asset import load_usd_asset  # noqa: E402
 GRID = (0.75, 1.0, 1.25)
 
 
-def rollout(env: GaitEnv, policy: ActorCritic, seconds: float, angle_dofs: dict[str, int]):
+def rollout(env: GaitEnv, policy: ActorCritic, seconds: float):
     """Runs every agent for ``seconds``; returns fallen [A], time to the first fall [s] (``seconds`` if none)
-    [A], forward speed [A] and per control step the phases, sagittal angles and which agents have not fallen
-    yet."""
+    [A], forward speed [A] and per control step the phases [A], joint_q [A, 57] and which agents have not
+    fallen yet [A]."""
     steps = int(round(seconds / env.control_dt))
     obs = env.reset()
     fallen = torch.zeros(env.num_envs, dtype=torch.bool, device=env.device)
     time_to_fall = torch.full((env.num_envs,), seconds, device=env.device)
     distance = torch.zeros(env.num_envs, device=env.device)
-    phases, angles, upright = [], [], []
+    phases, joint_q, upright = [], [], []
     with torch.no_grad():
         for step in range(steps):
             before = env.sim.torch("body_q")[:, 0, 2].clone()
@@ -57,12 +57,11 @@ def rollout(env: GaitEnv, policy: ActorCritic, seconds: float, angle_dofs: dict[
             distance += torch.where(fallen | done, torch.zeros_like(before), env.sim.torch("body_q")[:, 0, 2] - before)
             time_to_fall = torch.where(fell & ~fallen, (step + 1) * env.control_dt, time_to_fall)
             fallen |= fell
-            q = env.sim.torch("joint_q")
             phases.append((env.phase % 1.0).cpu().numpy())
             upright.append((~fallen).cpu().numpy())
             # Copies: on the CPU, .cpu().numpy() would alias the simulator's live buffer.
-            angles.append({k: q[:, c].cpu().numpy().copy() for k, c in angle_dofs.items()})
-    return (fallen.cpu().numpy(), time_to_fall.cpu().numpy(), (distance / seconds).cpu().numpy(), phases, angles,
+            joint_q.append(env.sim.torch("joint_q").cpu().numpy().copy())
+    return (fallen.cpu().numpy(), time_to_fall.cpu().numpy(), (distance / seconds).cpu().numpy(), phases, joint_q,
             upright)
 
 
@@ -87,28 +86,23 @@ def main(argv=None):
     grid = torch.tensor([(s, c) for s in GRID for c in GRID], device=torch_device).repeat_interleave(args.agents, 0)
     healthy.gait[:] = grid
     sampler = ConditionSampler(layout, device=torch_device)
-    joint_coords = sagittal_coordinates(spec, "R")
 
     env, policy = policy_environment(args.policy, spec, reference, healthy, sampler, device=device.alias)
-    fallen_h, fall_time_h, speed_h, phases, angles, upright = rollout(env, policy, args.seconds, joint_coords)
+    fallen_h, fall_time_h, speed_h, phases, joint_q, upright = rollout(env, policy, args.seconds)
     target_h = env.target_speed().cpu().numpy()
     full = sampler.sample(count, torch.Generator(device=torch_device).manual_seed(7), level=1.0)
     env_full, _ = policy_environment(args.policy, spec, reference, full, sampler, device=device.alias)
-    fallen_f, fall_time_f, _, _, _, _ = rollout(env_full, policy, args.seconds, joint_coords)
+    fallen_f, fall_time_f, _, _, _, _ = rollout(env_full, policy, args.seconds)
 
     # Joint angles of the healthy gait (stride = cadence = 1) up to each agent's first fall (a fallen agent
     # restarts), binned by phase into 51 points; a point no upright sample reached is NaN: outside the band.
     centre = ((grid[:, 0] == 1.0) & (grid[:, 1] == 1.0)).cpu().numpy()
     # Phase 0 of the reference cycle is not a heel strike: the clinical cycle starts at the right heel strike.
-    report_angles, fractions = {}, {}
-    ph = (np.concatenate(phases) - reference.heel_strike_phase(spec, "R")) % 1.0
-    bins = np.clip((ph * 50).round().astype(int), 0, 50)
-    for joint, (_, sign, _) in SAGITTAL.items():
-        values = np.degrees(sign * np.concatenate([a[joint] for a in angles]))
-        mask = np.concatenate([centre & up for up in upright])
-        mean = np.array([values[mask & (bins == i)].mean() if np.any(mask & (bins == i)) else np.nan for i in range(51)])
-        report_angles[joint] = mean.tolist()
-        fractions[joint] = band_fraction(mean, joint) if np.isfinite(mean).any() else 0.0
+    mask = np.concatenate([centre & up for up in upright])
+    cycle_phase = (np.concatenate(phases)[mask] - reference.heel_strike_phase(spec, "R")) % 1.0
+    curves = phase_binned_angles(spec, np.concatenate(joint_q)[mask], cycle_phase, "R")
+    report_angles = {joint: curve.tolist() for joint, curve in curves.items()}
+    fractions = {joint: band_fraction(curve, joint) for joint, curve in curves.items()}
     fractions["mean"] = float(np.mean([fractions[j] for j in SAGITTAL]))
     ok = ~fallen_h
     speed_error = float(np.mean(np.abs(speed_h[ok] - target_h[ok]) / target_h[ok])) if ok.any() else None

@@ -51,6 +51,18 @@ def cycle_curve(values: np.ndarray, times: np.ndarray, start: float, end: float)
     return np.interp(t, times, values)
 
 
+def phase_binned_angles(spec: MusculoskeletonSpec, joint_q: np.ndarray, cycle_phase: np.ndarray, side: str
+                        ) -> dict[str, np.ndarray]:
+    """Sagittal angles [deg] of one leg over the gait cycle, [51] each: the mean of the samples joint_q [T, 57]
+    whose ``cycle_phase`` [T] (cycles from the leg's heel strike, in [0, 1)) rounds to each 2 % point; NaN
+    where none does."""
+    bins = np.clip(np.round(np.asarray(cycle_phase) * (CYCLE_POINTS - 1)).astype(int), 0, CYCLE_POINTS - 1)
+    if len(bins) == 0:
+        return {joint: np.full(CYCLE_POINTS, np.nan) for joint in SAGITTAL}
+    return {joint: np.array([values[bins == i].mean() if np.any(bins == i) else np.nan for i in range(CYCLE_POINTS)])
+            for joint, values in sagittal_angles(spec, joint_q, side).items()}
+
+
 def normative_band(joint: str, speed: str = "Free", path: str | os.PathLike = NORMATIVE_PATH):
     """(percent of cycle, lower, upper) of the normative sagittal angle [deg], each [51]."""
     with open(path) as f:
