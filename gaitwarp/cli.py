@@ -196,14 +196,13 @@ def _walk(spec, layout, policy_path: str, conditions, seconds: float, device, se
     recording should not show); returns the simulator, agent 0's recorder, activations, phases and joint_q,
     the reference, ``walked_s`` (the time recorded) and ``fell_after_s`` (the time of the fall, one control
     step after the last recorded state; None if agent 0 stayed up)."""
-    import torch
     from tqdm import tqdm
 
     import warp as wp
 
     from .export import GaitRecorder
     from .learn.samplers import ConditionSampler
-    from .sim.gait_env import policy_environment
+    from .sim.gait_env import policy_environment, steps_to_first_fall
     from .sim.reference_motion import ReferenceMotion
 
     if not os.path.isfile(policy_path):
@@ -216,17 +215,24 @@ def _walk(spec, layout, policy_path: str, conditions, seconds: float, device, se
     out = {"sim": env.sim, "recorder": recorder, "reference": env.reference, "activations": [], "phases": [],
            "joint_q": [], "fell_after_s": None}
     recorder.capture()
-    with torch.no_grad():
-        for step in tqdm(range(int(round(seconds / env.control_dt))), desc="simulate (walking)", unit="step"):
-            obs, _, done, _ = env.step(policy.act_inference(obs))
-            if bool(done[0]):
-                out["fell_after_s"] = (step + 1) * env.control_dt
-                break
-            recorder.capture()
-            # Copies: on the CPU, .cpu().numpy() would alias the simulator's live buffers.
-            out["activations"].append(env.sim.torch("activation")[0].cpu().numpy().copy())
-            out["joint_q"].append(env.sim.torch("joint_q")[0].cpu().numpy().copy())
-            out["phases"].append(float(env.phase[0]) % 1.0)
+    steps = int(round(seconds / env.control_dt))
+    progress = tqdm(total=steps, desc="simulate (walking)", unit="step")
+
+    def record(upright) -> bool:
+        progress.update(1)
+        if not bool(upright[0]):
+            return True  # agent 0 fell (and restarted): the recording ends
+        recorder.capture()
+        # Copies: on the CPU, .cpu().numpy() would alias the simulator's live buffers.
+        out["activations"].append(env.sim.torch("activation")[0].cpu().numpy().copy())
+        out["joint_q"].append(env.sim.torch("joint_q")[0].cpu().numpy().copy())
+        out["phases"].append(float(env.phase[0]) % 1.0)
+        return False
+
+    upright_steps = int(steps_to_first_fall(env, obs, policy.act_inference, steps, record)[0])
+    progress.close()
+    if upright_steps < steps:
+        out["fell_after_s"] = (upright_steps + 1) * env.control_dt
     out["walked_s"] = len(out["phases"]) * env.control_dt
     return out
 

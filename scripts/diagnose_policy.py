@@ -24,27 +24,27 @@ sys.path.insert(0, REPO)
 
 from gaitwarp.learn.samplers import ConditionSampler  # noqa: E402
 from gaitwarp.sim.conditions import ConditionLayout, Conditions  # noqa: E402
-from gaitwarp.sim.gait_env import policy_environment  # noqa: E402
+from gaitwarp.sim.gait_env import policy_environment, steps_to_first_fall  # noqa: E402
 from gaitwarp.sim.reference_motion import ReferenceMotion  # noqa: E402
 from gaitwarp.sim.usd_asset import load_usd_asset  # noqa: E402
 
 
 def upright_steps(env, act, steps: int) -> tuple[torch.Tensor, torch.Tensor]:
     """Control steps each agent stays up before its first fall [A], and the mean |action| per action
-    dimension over the agents still up [actions]."""
-    obs = env.reset()
-    up = torch.ones(env.num_envs, dtype=torch.bool, device=env.device)
-    count = torch.zeros(env.num_envs, device=env.device)
+    dimension over the agents still up after the step [actions]."""
     magnitude = torch.zeros(env.num_actions, device=env.device)
     samples = torch.zeros((), device=env.device)
-    with torch.no_grad():
-        for _ in range(steps):
-            actions = act(obs)
-            magnitude += (actions.abs() * up[:, None]).sum(0)
-            samples += up.sum()
-            obs, _, done, _ = env.step(actions)
-            up &= ~done
-            count += up
+    last = {}
+
+    def act_and_keep(obs):
+        last["actions"] = act(obs)
+        return last["actions"]
+
+    def accumulate(up: torch.Tensor) -> None:
+        magnitude.add_((last["actions"].abs() * up[:, None]).sum(0))
+        samples.add_(up.sum())
+
+    count = steps_to_first_fall(env, env.reset(), act_and_keep, steps, accumulate)
     return count, magnitude / samples.clamp(min=1)
 
 
@@ -71,7 +71,7 @@ def main(argv=None):
         act = policy.act_inference if name == "policy" else (lambda obs: torch.zeros(
             (obs.shape[0], env.num_actions), device=obs.device))
         count, magnitude = upright_steps(env, act, steps)
-        report[f"{name}_mean_upright_s"] = float(count.mean()) * env.control_dt
+        report[f"{name}_mean_upright_s"] = float(count.float().mean()) * env.control_dt
         if name == "policy":
             report["mean_abs_action"] = float(magnitude[:-1].mean())
             report["max_mean_abs_action"] = float(magnitude[:-1].max())

@@ -31,7 +31,7 @@ from gaitwarp.gait.angles import SAGITTAL, band_fraction, phase_binned_angles, p
 from gaitwarp.learn.ppo import ActorCritic  # noqa: E402
 from gaitwarp.learn.samplers import ConditionSampler  # noqa: E402
 from gaitwarp.sim.conditions import ConditionLayout, Conditions  # noqa: E402
-from gaitwarp.sim.gait_env import GaitEnv, policy_environment  # noqa: E402
+from gaitwarp.sim.gait_env import GaitEnv, policy_environment, steps_to_first_fall  # noqa: E402
 from gaitwarp.sim.reference_motion import ReferenceMotion  # noqa: E402
 from gaitwarp.sim.usd_asset import load_usd_asset  # noqa: E402
 
@@ -40,29 +40,25 @@ GRID = (0.75, 1.0, 1.25)
 
 def rollout(env: GaitEnv, policy: ActorCritic, seconds: float):
     """Runs every agent for ``seconds``; returns fallen [A], time to the first fall [s] (``seconds`` if none)
-    [A], forward speed [A] and per control step the phases [A], joint_q [A, 57] and which agents have not
-    fallen yet [A]."""
+    [A], forward speed [A] until then and per control step the phases [A], joint_q [A, 57] and which agents
+    have not fallen yet [A]."""
     steps = int(round(seconds / env.control_dt))
     obs = env.reset()
-    fallen = torch.zeros(env.num_envs, dtype=torch.bool, device=env.device)
-    time_to_fall = torch.full((env.num_envs,), seconds, device=env.device)
-    distance = torch.zeros(env.num_envs, device=env.device)
+    start = env.sim.torch("body_q")[:, 0, 2].clone()
+    forward = start.clone()
     phases, joint_q, upright = [], [], []
-    with torch.no_grad():
-        for step in range(steps):
-            before = env.sim.torch("body_q")[:, 0, 2].clone()
-            obs, _, done, extras = env.step(policy.act_inference(obs))
-            fell = done & ~extras["time_outs"]
-            # Distance walked by agents that have not fallen yet (a fall restarts the agent).
-            distance += torch.where(fallen | done, torch.zeros_like(before), env.sim.torch("body_q")[:, 0, 2] - before)
-            time_to_fall = torch.where(fell & ~fallen, (step + 1) * env.control_dt, time_to_fall)
-            fallen |= fell
-            phases.append((env.phase % 1.0).cpu().numpy())
-            upright.append((~fallen).cpu().numpy())
-            # Copies: on the CPU, .cpu().numpy() would alias the simulator's live buffer.
-            joint_q.append(env.sim.torch("joint_q").cpu().numpy().copy())
-    return (fallen.cpu().numpy(), time_to_fall.cpu().numpy(), (distance / seconds).cpu().numpy(), phases, joint_q,
-            upright)
+
+    def record(up: torch.Tensor) -> None:
+        forward.copy_(torch.where(up, env.sim.torch("body_q")[:, 0, 2], forward))  # frozen at the first fall
+        phases.append((env.phase % 1.0).cpu().numpy())
+        # Copies: on the CPU, .cpu().numpy() would alias the live mask and the simulator's buffer.
+        upright.append(up.cpu().numpy().copy())
+        joint_q.append(env.sim.torch("joint_q").cpu().numpy().copy())
+
+    count = steps_to_first_fall(env, obs, policy.act_inference, steps, record)
+    fallen = (count < steps).cpu().numpy()
+    time_to_fall = np.where(fallen, (count.cpu().numpy() + 1) * env.control_dt, seconds)
+    return fallen, time_to_fall, ((forward - start) / seconds).cpu().numpy(), phases, joint_q, upright
 
 
 def main(argv=None):
