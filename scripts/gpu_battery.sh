@@ -3,7 +3,9 @@
 # are unpacked (../shared/gpu/README.md; usd-core travels as a wheel in .whl/):
 #   bash .gpu/p2/unpack.sh && python3 -m pip install -q --no-index --no-deps --target /tmp/site .whl/*.whl \
 #     && bash scripts/gpu_battery.sh check
-#   bash scripts/gpu_battery.sh recondition | bench | train [minutes [agents]]   (later calls, machine still warm)
+#   bash scripts/gpu_battery.sh recondition | bench | train [minutes [agents [name [train_policy.py options]]]]
+#   (later calls, machine still warm). Named runs can train side by side on one card to compare options at
+#   equal wall time, e.g. `train 6 4096 a & train 6 4096 b --env residual_scale=0.1; wait`.
 # Results land under $OUT (or out/gpu). The first run on a fresh machine also compiles the kernels (~2 min).
 # Training resumes across calls (in /tmp/gwrun while the machine stays warm) and across machines: the
 # checkpoint comes back split into 15 MB parts (run/ckpt.part.*, as device results are at most 16 MB a
@@ -13,7 +15,7 @@ set -euo pipefail
 out=${OUT:-out/gpu}
 mkdir -p "$out"
 export PYTHONPATH=$PWD:/tmp/site MUJOCO_GL=egl PYTHONUNBUFFERED=1
-step=${1:?usage: gpu_battery.sh check|recondition|bench|train [minutes [agents]]}
+step=${1:?usage: gpu_battery.sh check|recondition|bench|train [minutes [agents [name [options]]]]}
 case "$step" in
   check) python3 scripts/check_devices.py --device cuda:0 --out "$out" ;;
   recondition) python3 scripts/profile_recondition.py --device cuda:0 --agents 8192 --count 4096 --reps 3 ;;
@@ -23,24 +25,38 @@ case "$step" in
     # resumes from the checkpoint parts in runs/gait/ if a call carried them there (39 MB: a call of its
     # own, e.g. carry runs/gait and `mkdir -p /tmp/gwrun && cat runs/gait/ckpt.part.* >
     # /tmp/gwrun/checkpoint.pt`), else starts from the shipped policy's weights.
-    run=/tmp/gwrun
-    mkdir -p "$run" "$out/run"
-    if [ ! -f "$run/checkpoint.pt" ] && ls runs/gait/ckpt.part.* >/dev/null 2>&1; then
+    # A named run (the argument after agents) has its own folders and Warp kernel cache (side-by-side runs would
+    # otherwise compile into one cache at once), takes the further arguments as train_policy.py options
+    # and brings back only policy.pt and log.csv.
+    name=${4:-}
+    run=/tmp/gwrun${name:+-$name}
+    res="$out/run${name:+-$name}"
+    extra=("${@:5}")
+    if [ -n "$name" ]; then
+      export WARP_CACHE_PATH=/tmp/warpcache-$name
+      [ -d "$WARP_CACHE_PATH" ] || [ ! -d ~/.cache/warp ] || cp -r ~/.cache/warp "$WARP_CACHE_PATH"
+    fi
+    mkdir -p "$run" "$res"
+    if [ -z "$name" ] && [ ! -f "$run/checkpoint.pt" ] && ls runs/gait/ckpt.part.* >/dev/null 2>&1; then
       cat runs/gait/ckpt.part.* > "$run/checkpoint.pt"
       cp runs/gait/log.csv "$run/" 2>/dev/null || true
     fi
     init=()
     [ -f assets/policy/policy.pt ] && init=(--init-from assets/policy/policy.pt)
     python3 scripts/train_policy.py --device cuda:0 --envs "${3:-4096}" --minutes "${2:-6}" --run "$run" \
-      --no-progress ${init[@]+"${init[@]}"}
-    cp "$run/policy.pt" "$run/log.csv" "$out/run/"
-    split -b 15m "$run/checkpoint.pt" "$out/run/ckpt.part."
+      --no-progress ${init[@]+"${init[@]}"} ${extra[@]+"${extra[@]}"}
+    cp "$run/policy.pt" "$run/log.csv" "$res/"
+    # A named run's checkpoint stays on the machine (side-by-side runs would bring back too much at once).
+    [ -z "$name" ] || exit 0
+    split -b 15m "$run/checkpoint.pt" "$res/ckpt.part."
     # The compiled kernels, to carry to the next fresh machine (saves ~95 s of compilation there): copy
     # warp_cache.tar.xz to .gpu/ here, carry it with the first part, and unpack it in that call with
     # `mkdir -p ~/.cache && tar -xJf .gpu/warp_cache.tar.xz -C ~/.cache`.
     cache=$(python3 -c "import warp as wp; wp.config.quiet = True; wp.init(); print(wp.config.kernel_cache_dir)" 2>/dev/null | tail -1) || true
     [ -d "$cache" ] || { echo "no Warp kernel cache found: not kept"; exit 0; }
-    tar -C "$(dirname "$(dirname "$cache")")" -cf - "$(basename "$(dirname "$cache")")/$(basename "$cache")" \
+    # Stored as warp/<version>, where Warp looks by default, whichever cache folder the run used.
+    tar -C "$(dirname "$(dirname "$cache")")" --transform "s,^[^/]*,warp," \
+      -cf - "$(basename "$(dirname "$cache")")/$(basename "$cache")" \
       | xz -T0 -6 > "$out/warp_cache.tar.xz"
     [ "$(stat -c %s "$out/warp_cache.tar.xz")" -le 15728640 ] || { echo "kernel cache over 15 MB: not kept"; rm "$out/warp_cache.tar.xz"; } ;;
   *) echo "unknown step $step (check|recondition|bench|train)"; exit 2 ;;
