@@ -40,13 +40,15 @@ GRID = (0.75, 1.0, 1.25)
 
 def rollout(env: GaitEnv, policy: ActorCritic, seconds: float):
     """Runs every agent for ``seconds``; returns fallen [A], time to the first fall [s] (``seconds`` if none)
-    [A], forward speed [A] until then and per control step the phases [A], joint_q [A, 57] and which agents
-    have not fallen yet [A]."""
+    [A], forward speed [A] until then, the mean muscle activation over the agents' upright steps, and per
+    control step the phases [A], joint_q [A, 57] and which agents have not fallen yet [A]."""
     steps = int(round(seconds / env.control_dt))
     obs = env.reset()
     start = env.sim.torch("body_q")[:, 0, 2].clone()
     forward = start.clone()
     phases, joint_q, upright = [], [], []
+    activation_sum = torch.zeros((), device=env.device)
+    upright_steps = torch.zeros((), device=env.device)
 
     def record(up: torch.Tensor) -> None:
         forward.copy_(torch.where(up, env.sim.torch("body_q")[:, 0, 2], forward))  # frozen at the first fall
@@ -54,11 +56,15 @@ def rollout(env: GaitEnv, policy: ActorCritic, seconds: float):
         # Copies: on the CPU, .cpu().numpy() would alias the live mask and the simulator's buffer.
         upright.append(up.cpu().numpy().copy())
         joint_q.append(env.sim.torch("joint_q").cpu().numpy().copy())
+        activation_sum.add_((env.sim.torch("activation").mean(1) * up).sum())
+        upright_steps.add_(up.sum())
+        return not bool(up.any())  # once every agent has fallen, later steps change nothing reported
 
     count = steps_to_first_fall(env, obs, policy.act_inference, steps, record)
     fallen = (count < steps).cpu().numpy()
     time_to_fall = np.where(fallen, (count.cpu().numpy() + 1) * env.control_dt, seconds)
-    return fallen, time_to_fall, ((forward - start) / seconds).cpu().numpy(), phases, joint_q, upright
+    mean_activation = float(activation_sum / upright_steps.clamp(min=1))
+    return fallen, time_to_fall, ((forward - start) / seconds).cpu().numpy(), mean_activation, phases, joint_q, upright
 
 
 def main(argv=None):
@@ -84,11 +90,11 @@ def main(argv=None):
     sampler = ConditionSampler(layout, device=torch_device)
 
     env, policy = policy_environment(args.policy, spec, reference, healthy, sampler, device=device.alias)
-    fallen_h, fall_time_h, speed_h, phases, joint_q, upright = rollout(env, policy, args.seconds)
+    fallen_h, fall_time_h, speed_h, activation_h, phases, joint_q, upright = rollout(env, policy, args.seconds)
     target_h = env.target_speed().cpu().numpy()
     full = sampler.sample(count, torch.Generator(device=torch_device).manual_seed(7), level=1.0)
     env_full, _ = policy_environment(args.policy, spec, reference, full, sampler, device=device.alias)
-    fallen_f, fall_time_f, _, _, _, _ = rollout(env_full, policy, args.seconds)
+    fallen_f, fall_time_f, _, _, _, _, _ = rollout(env_full, policy, args.seconds)
 
     # Joint angles of the healthy gait (stride = cadence = 1) up to each agent's first fall (a fallen agent
     # restarts), binned by phase into 51 points; a point no upright sample reached is NaN: outside the band.
@@ -112,7 +118,7 @@ def main(argv=None):
         "full_range_mean_time_to_fall_s": float(fall_time_f.mean()),
         "speed_rel_error": speed_error, "normative_band_fraction": fractions,
         "healthy_joint_angles_deg": report_angles,
-        "mean_activation": float(env.sim.torch("activation").mean()),
+        "mean_activation": activation_h,  # healthy agents, over their steps before the first fall
     }
     os.makedirs(args.out, exist_ok=True)
     path = os.path.join(args.out, "policy_eval.json")
