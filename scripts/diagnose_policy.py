@@ -6,7 +6,11 @@ network either way), and the size of its actions.
 Healthy agents start from random phases of the reference cycle; each runs until its first fall or
 ``--seconds``. A policy that has learned to balance keeps agents up much longer than zero residuals
 (the PD targets then follow the reference cycle exactly); one that has not yet uses small actions
-(|action| x residual_scale is the residual in rad). Prints one JSON object.
+(|action| x residual_scale is the residual in rad). It also replays the training's own episodes
+(conditions drawn at the export's curriculum level, all strides and cadences, sampled actions,
+re-conditioning rounds) and reports their falls per agent and second, the ``episode/falls_per_agent_s``
+of the training log: healthy agents at stride = cadence = 1 are the harder case, slow gaits stay up
+longer. Prints one JSON object.
 """
 
 from __future__ import annotations
@@ -22,6 +26,7 @@ import warp as wp
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
 
+from gaitwarp.learn.checkpoint import load_checkpoint  # noqa: E402
 from gaitwarp.learn.samplers import ConditionSampler  # noqa: E402
 from gaitwarp.sim.conditions import ConditionLayout, Conditions  # noqa: E402
 from gaitwarp.sim.gait_env import policy_environment, steps_to_first_fall  # noqa: E402
@@ -46,6 +51,23 @@ def upright_steps(env, act, steps: int) -> tuple[torch.Tensor, torch.Tensor]:
 
     count = steps_to_first_fall(env, env.reset(), act_and_keep, steps, accumulate)
     return count, magnitude / samples.clamp(min=1)
+
+
+def training_falls_per_agent_s(policy_path: str, spec, reference, layout, agents: int, seconds: float,
+                               device: str | None) -> float:
+    """Falls per agent and second in the training's episodes of the policy (sampled actions, seeded)."""
+    torch_device = wp.device_to_torch(wp.get_device(device))
+    sampler = ConditionSampler(layout, device=torch_device)
+    level = float(load_checkpoint(policy_path, map_location="cpu")["curriculum_level"])
+    conditions = sampler.sample(agents, torch.Generator(device=torch_device).manual_seed(3), level=level)
+    env, policy = policy_environment(policy_path, spec, reference, conditions, sampler, device=device, as_trained=True)
+    torch.manual_seed(0)
+    obs, falls = env.reset(), []
+    with torch.no_grad():
+        for _ in range(int(round(seconds / env.control_dt))):
+            obs, _, _, extras = env.step(policy.act(obs)[0])
+            falls.append(extras["episode"]["falls_per_agent_s"])
+    return float(torch.stack(falls).mean())
 
 
 def main(argv=None):
@@ -76,6 +98,8 @@ def main(argv=None):
             report["mean_abs_action"] = float(magnitude[:-1].mean())
             report["max_mean_abs_action"] = float(magnitude[:-1].max())
             report["mean_abs_residual_rad"] = float(magnitude[:-1].mean()) * env.config.residual_scale
+    report["training_episodes_falls_per_agent_s"] = training_falls_per_agent_s(
+        args.policy, spec, reference, layout, 2 * args.agents, 2 * args.seconds, args.device)
     print(json.dumps(report, indent=1))
 
 

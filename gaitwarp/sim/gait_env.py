@@ -365,17 +365,24 @@ class GaitEnv(VecEnv):
 
 
 def policy_environment(policy_path: str, spec: MusculoskeletonSpec, reference: ReferenceMotion, conditions: Conditions,
-                       sampler: ConditionSampler, *, device: str | None = None, seed: int = 1
+                       sampler: ConditionSampler, *, device: str | None = None, seed: int = 1, as_trained: bool = False
                        ) -> tuple[GaitEnv, ActorCritic]:
     """An environment for running an exported policy (``scripts/train_policy.py``'s ``policy.pt``): its muscle
     network in the substeps, the env options it was trained with, the given conditions (kept: no
-    re-conditioning rounds), no time-outs; and the policy, checked against it."""
+    re-conditioning rounds), no time-outs; and the policy, checked against it.
+
+    ``as_trained=True`` keeps the training's time-outs and re-conditioning rounds (ended agents get new
+    anatomies at the export's curriculum level): the episodes whose statistics the training log shows.
+    """
     payload = load_checkpoint(policy_path, map_location="cpu")
     torch_device = wp.device_to_torch(wp.get_device(device))
-    # The options the policy was trained with, but episodes that neither time out nor change anatomy.
-    config = GaitEnvConfig(**{**payload.get("env_config", {}), "horizon": 10 ** 9, "recondition_interval": 10 ** 9})
+    config = payload.get("env_config", {})
+    if not as_trained:
+        # The options the policy was trained with, but episodes that neither time out nor change anatomy.
+        config = {**config, "horizon": 10 ** 9, "recondition_interval": 10 ** 9}
     env = GaitEnv(spec, conditions.agent_count, reference, load_muscle_network(payload, torch_device), sampler,
-                  device=device, config=config, seed=seed, conditions=conditions)
+                  device=device, config=GaitEnvConfig(**config), seed=seed, conditions=conditions,
+                  curriculum_level=float(payload.get("curriculum_level", 1.0)))
     return env, load_policy(payload, policy_path, env.num_obs, env.num_actions, torch_device)
 
 
