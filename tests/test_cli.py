@@ -105,6 +105,7 @@ def test_train_then_evaluate_from_the_command_line(tmp_path):
     for key in ("healthy_fall_rate", "full_range_fall_rate", "speed_rel_error", "normative_band_fraction", "checkpoint"):
         assert key in report
     assert set(report["normative_band_fraction"]) == {"hip", "knee", "ankle", "mean"}
+    assert 0.0 < report["mean_activation"] < 1.0  # over the healthy agents' upright steps
 
 
 def test_diagnose_policy_compares_the_shipped_policy_with_zero_residuals(capsys):
@@ -120,4 +121,8 @@ def test_diagnose_policy_compares_the_shipped_policy_with_zero_residuals(capsys)
     for key in ("policy_mean_upright_s", "zero_residuals_mean_upright_s"):
         assert 0.0 <= report[key] <= 0.2 + 1e-6
     assert report["mean_abs_action"] > 0.0
-    assert report["mean_abs_residual_rad"] == pytest.approx(0.04 * report["mean_abs_action"])
+    assert 0.0 <= report["training_episodes_falls_per_agent_s"] <= 30.0  # at most every agent every step
+    from gaitwarp.learn.checkpoint import load_checkpoint
+
+    residual_scale = load_checkpoint(str(cli.SHIPPED_POLICY))["env_config"]["residual_scale"]
+    assert report["mean_abs_residual_rad"] == pytest.approx(residual_scale * report["mean_abs_action"])
