@@ -9,8 +9,8 @@ Healthy agents start from random phases of the reference cycle; each runs until 
 (|action| x residual_scale is the residual in rad). It also replays the training's own episodes
 (conditions drawn at the export's curriculum level, all strides and cadences, sampled actions,
 re-conditioning rounds; 2 x ``--agents`` agents for 2 x ``--seconds``) and reports their falls per agent
-and second, the ``episode/falls_per_agent_s`` of the training log: healthy agents at stride = cadence = 1 are the harder case, slow gaits stay up
-longer. Prints one JSON object.
+and second, the ``episode/falls_per_agent_s`` of the training log: healthy agents at stride = cadence = 1
+are the harder case, slow gaits stay up longer. Prints one JSON object.
 """
 
 from __future__ import annotations

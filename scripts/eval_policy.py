@@ -50,7 +50,7 @@ def rollout(env: GaitEnv, policy: ActorCritic, seconds: float):
     activation_sum = torch.zeros((), device=env.device)
     upright_steps = torch.zeros((), device=env.device)
 
-    def record(up: torch.Tensor) -> None:
+    def record(up: torch.Tensor) -> bool:
         forward.copy_(torch.where(up, env.sim.torch("body_q")[:, 0, 2], forward))  # frozen at the first fall
         phases.append((env.phase % 1.0).cpu().numpy())
         # Copies: on the CPU, .cpu().numpy() would alias the live mask and the simulator's buffer.
