@@ -118,7 +118,7 @@ def test_diagnose_policy_compares_the_shipped_policy_with_zero_residuals(capsys)
     module.main(["--policy", str(cli.SHIPPED_POLICY), "--device", "cpu", "--agents", "2", "--seconds", "0.2"])
     out = capsys.readouterr().out
     report = json.loads(out[out.index("{"):out.rindex("}") + 1])
-    for key in ("policy_mean_upright_s", "zero_residuals_mean_upright_s"):
+    for key in ("policy_mean_upright_s", "zero_residuals_mean_upright_s", "ideal_pd_mean_upright_s"):
         assert 0.0 <= report[key] <= 0.2 + 1e-6
     assert report["mean_abs_action"] > 0.0
     assert 0.0 <= report["training_episodes_falls_per_agent_s"] <= 30.0  # at most every agent every step

@@ -231,13 +231,8 @@ class GaitEnv(VecEnv):
         return self._to_heading_frame(feet, cos, sin)
 
     def fallen(self) -> torch.Tensor:
-        """Agents that fell or diverged, [A] bool."""
-        cfg = self.config
-        body_q = self.sim.torch("body_q")
-        stand = wp.to_torch(self.msm.model.joint_q).view(self.num_envs, -1)[:, 1]  # standing pelvis height
-        head_stand = stand + (self.spec.body_xform[self._head, 1] - self.spec.body_xform[0, 1]) * self._gait_scales()[2]
-        low = (body_q[:, 0, 1] < cfg.pelvis_fall_ratio * stand) | (body_q[:, self._head, 1] < cfg.head_fall_ratio * head_stand)
-        return low | (self.sim.torch("diverged") != 0) | ~torch.isfinite(body_q).all(dim=(1, 2))
+        """Agents that fell or diverged, [A] bool (:func:`fallen_agents`)."""
+        return fallen_agents(self.sim, self.config)
 
     # --- VecEnv ------------------------------------------------------------------------------------------------
     def reset(self) -> torch.Tensor:
@@ -362,6 +357,20 @@ class GaitEnv(VecEnv):
         self.sim.set_conditions(conditions.to(self.device), ids)
         self._restart(mask)
         return mask
+
+
+def fallen_agents(sim: Simulator, config: GaitEnvConfig) -> torch.Tensor:
+    """Agents of ``sim`` that fell or diverged, [A] bool: the pelvis below ``config.pelvis_fall_ratio`` x its
+    standing height, the head below ``config.head_fall_ratio`` x its own, a divergence flag or a non-finite
+    pose."""
+    msm, spec = sim.msm, sim.msm.spec
+    body_q = sim.torch("body_q")
+    head = spec.body_index(HEAD_BODY)
+    stand = wp.to_torch(msm.model.joint_q).view(msm.agent_count, -1)[:, 1]  # standing pelvis height
+    global_scale = msm.conditions.skeleton[:, msm.condition_layout.skeleton_names.index("global")]
+    head_stand = stand + (spec.body_xform[head, 1] - spec.body_xform[0, 1]) * global_scale
+    low = (body_q[:, 0, 1] < config.pelvis_fall_ratio * stand) | (body_q[:, head, 1] < config.head_fall_ratio * head_stand)
+    return low | (sim.torch("diverged") != 0) | ~torch.isfinite(body_q).all(dim=(1, 2))
 
 
 def policy_environment(policy_path: str, spec: MusculoskeletonSpec, reference: ReferenceMotion, conditions: Conditions,
