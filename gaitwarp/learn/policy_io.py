@@ -8,11 +8,11 @@ actions change by about 1e-3 of their scale (``tests/test_ppo.py``)."""
 from __future__ import annotations
 
 from .checkpoint import save_checkpoint
+from .muscle_net import MuscleCoordinationNetwork
+from .ppo import ActorCritic, ActorCriticConfig
 
 POLICY_FORMAT = "gaitwarp.policy/2"
 """Format tag of the export (2: float16 weights, value net, curriculum level)."""
-from .muscle_net import MuscleCoordinationNetwork
-from .ppo import ActorCritic, ActorCriticConfig
 
 
 def load_muscle_network(payload: dict, device) -> MuscleCoordinationNetwork:
