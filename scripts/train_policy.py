@@ -75,7 +75,9 @@ class _EnvOptions:
         return dataclasses.asdict(self.config)
 
     def load_state_dict(self, state: dict) -> None:
-        _check_same("env options", state, dataclasses.asdict(self.config), "pass the same --env options")
+        # Options added since the checkpoint was written read as their defaults.
+        saved = dataclasses.asdict(GaitEnvConfig(**state))
+        _check_same("env options", saved, dataclasses.asdict(self.config), "pass the same --env options")
 
 
 def env_config_from(options: list[str], base: dict | None = None) -> GaitEnvConfig:

@@ -171,3 +171,19 @@ def test_muscle_warm_start_lowers_the_torque_error(spec, reference):
     after = float(trainer.loss(held_out)[1].detach())
     assert after < 0.8 * before, (before, after)
     assert trainer.optimizer.param_groups[0]["lr"] == trainer.config.lr
+
+
+def test_balance_feedback_adds_its_offsets_to_the_pd_targets(spec, reference):
+    plain, balanced = _env(spec, reference), _env(spec, reference, balance_feedback=1.0)
+    for env in (plain, balanced):
+        env.reset()
+    state = balanced.sim.torch("body_q").clone(), balanced.sim.torch("body_qd").clone()
+    torch.testing.assert_close(state[0], plain.sim.torch("body_q"))  # same seed, same start
+    expected = balanced.balance.offsets(*state, balanced._body_mass, balanced.phase, balanced.target_speed(),
+                                        balanced.balance_gains)
+    assert expected.abs().max() > 1e-3
+    actions = torch.full((3, plain.num_actions), 0.5)
+    for env in (plain, balanced):
+        env.step(actions)
+    torch.testing.assert_close(wp.to_torch(balanced.controller.target_q) - wp.to_torch(plain.controller.target_q),
+                               expected, atol=1e-6, rtol=0)

@@ -27,8 +27,10 @@ from ..learn.ppo import ActorCritic, VecEnv
 from ..learn.samplers import ConditionSampler
 from .builder import build_model
 from .conditions import Conditions
+from .balance import TUNED_GAINS, BalanceFeedback
 from .muscle_control import MuscleNetworkController
 from .reference_motion import ReferenceMotion, leg_scale
+from .rotations import torch_quat_rotate, torch_quat_to_matrix
 from .simulator import Simulator, SimulatorConfig
 from .spec import MusculoskeletonSpec
 
@@ -50,6 +52,9 @@ class GaitEnvConfig:
     """Actions are clipped to +-this before scaling (residuals up to +-0.4 rad at the defaults)."""
     pd_stiffness_scale: float = 1.0
     """Multiplier of the skeleton file's PD stiffness kp in tau_des (damping follows, sqrt(2 kp))."""
+    balance_feedback: float = 0.0
+    """Multiplier of :data:`gaitwarp.sim.balance.TUNED_GAINS` in the balance feedback added to the PD targets
+    (0: none, as Generative GaitNet; 1: the tuned feedback, :mod:`gaitwarp.sim.balance`)."""
     phase_speed_scale: float = 0.001
     """Policy action -> extra phase per control step [cycles]."""
     pelvis_fall_ratio: float = 0.6
@@ -138,6 +143,10 @@ class GaitEnv(VecEnv):
         self._ended_since_round = torch.zeros(num_envs, dtype=torch.bool, device=self.device)
         self._control_steps = 0
         self._reference_state = self.msm.model.state()
+        self.balance = BalanceFeedback(spec, reference, self.device)
+        self.balance_gains = self.config.balance_feedback * torch.tensor(TUNED_GAINS, device=self.device).repeat(num_envs, 1)
+        """Balance-feedback gains of each agent, [A, 10] (:data:`gaitwarp.sim.balance.GAIN_NAMES`)."""
+        self._body_mass = wp.to_torch(self.msm.model.body_mass).view(num_envs, self.msm.body_count)
         self._graph = None
         self._cycle_spread = None
         self.muscle_tuple_sink = None
@@ -171,7 +180,7 @@ class GaitEnv(VecEnv):
     def _heading(self, body_q):
         """Pelvis heading (rotation about +y) as the (cos, sin) of its yaw, [A, 2]."""
         q = body_q[:, 0, 3:7]
-        forward = _quat_rotate(q, self._forward)
+        forward = torch_quat_rotate(q, self._forward)
         yaw = torch.atan2(forward[:, 0], forward[:, 2])
         return torch.cos(yaw), torch.sin(yaw)
 
@@ -186,7 +195,7 @@ class GaitEnv(VecEnv):
         cos, sin = self._heading(body_q)
         root = body_q[:, :1, :3] * self._horizontal
         position = self._to_heading_frame(body_q[:, :, :3] - root, cos, sin)
-        rot = _quat_to_matrix(body_q[:, :, 3:7])  # [A, B, 3, 3]
+        rot = torch_quat_to_matrix(body_q[:, :, 3:7])  # [A, B, 3, 3]
         rot = self._to_heading_frame(rot.transpose(-1, -2), cos, sin).transpose(-1, -2)
         six_d = rot[..., :2].reshape(self.num_envs, -1)
         velocity = self._to_heading_frame(body_qd[:, :, :3], cos, sin)
@@ -209,7 +218,7 @@ class GaitEnv(VecEnv):
         body_q, body_qd = self.sim.torch("body_q"), self.sim.torch("body_qd")
         head_velocity = body_qd[:, self._head, :3]
         acceleration = (head_velocity - self._head_velocity) / self.control_dt
-        up = _quat_rotate(body_q[:, self._head, 3:7], self._up)
+        up = torch_quat_rotate(body_q[:, self._head, 3:7], self._up)
         tilt = torch.acos(torch.clamp(up[:, 1], -1.0, 1.0))
         r_head = torch.exp(-cfg.head_acceleration_weight * acceleration.pow(2).sum(1)
                            - cfg.head_orientation_weight * tilt.pow(2))
@@ -274,6 +283,9 @@ class GaitEnv(VecEnv):
         actions = torch.clamp(actions, -cfg.action_clip, cfg.action_clip)
         reference_q, _ = self._reference_pose()
         target = reference_q[:, 7:] + cfg.residual_scale * actions[:, :-1]
+        if cfg.balance_feedback:
+            target = target + self.balance.offsets(self.sim.torch("body_q"), self.sim.torch("body_qd"), self._body_mass,
+                                                   self.phase, self.target_speed(), self.balance_gains)
         wp.to_torch(self.controller.target_q).copy_(target)
         self._head_velocity = self.sim.torch("body_qd")[:, self._head, :3].clone()
         self._advance()
@@ -414,19 +426,3 @@ def steps_to_first_fall(env: GaitEnv, obs: torch.Tensor, act, steps: int, on_ste
                 break
     return count
 
-
-def _quat_rotate(q: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-    """Rotates v [..., 3] by unit quaternions q [..., 4] (x, y, z, w)."""
-    xyz, w = q[..., :3], q[..., 3:4]
-    t = 2.0 * torch.cross(xyz, v, dim=-1)
-    return v + w * t + torch.cross(xyz, t, dim=-1)
-
-
-def _quat_to_matrix(q: torch.Tensor) -> torch.Tensor:
-    """Rotation matrices [..., 3, 3] of unit quaternions (x, y, z, w)."""
-    x, y, z, w = q.unbind(-1)
-    return torch.stack([
-        1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
-        2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
-        2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y),
-    ], dim=-1).view(*q.shape[:-1], 3, 3)

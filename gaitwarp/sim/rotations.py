@@ -1,8 +1,10 @@
-"""Rotation helpers in NumPy, batched over leading axes; quaternions are (x, y, z, w) as in Newton and the spec."""
+"""Rotation helpers in NumPy (and two in torch, for the environment's per-step work), batched over leading axes;
+quaternions are (x, y, z, w) as in Newton and the spec."""
 
 from __future__ import annotations
 
 import numpy as np
+import torch
 
 
 def quat_to_matrix(q: np.ndarray) -> np.ndarray:
@@ -70,3 +72,20 @@ def quat_rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
     # v' = v + 2 w (q_v x v) + 2 q_v x (q_v x v)
     t = 2.0 * np.cross(qv, v)
     return v + qw * t + np.cross(qv, t)
+
+
+def torch_quat_rotate(q: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """Rotates v [..., 3] by unit quaternions q [..., 4] (x, y, z, w)."""
+    xyz, w = q[..., :3], q[..., 3:4]
+    t = 2.0 * torch.cross(xyz, v, dim=-1)
+    return v + w * t + torch.cross(xyz, t, dim=-1)
+
+
+def torch_quat_to_matrix(q: torch.Tensor) -> torch.Tensor:
+    """Rotation matrices [..., 3, 3] of unit quaternions (x, y, z, w)."""
+    x, y, z, w = q.unbind(-1)
+    return torch.stack([
+        1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
+        2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
+        2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y),
+    ], dim=-1).view(*q.shape[:-1], 3, 3)
