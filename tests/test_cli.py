@@ -126,3 +126,19 @@ def test_diagnose_policy_compares_the_shipped_policy_with_zero_residuals(capsys)
 
     residual_scale = load_checkpoint(str(cli.SHIPPED_POLICY))["env_config"]["residual_scale"]
     assert report["mean_abs_residual_rad"] == pytest.approx(residual_scale * report["mean_abs_action"])
+
+
+def test_resume_reads_env_options_newer_than_the_checkpoint_as_defaults():
+    import dataclasses
+    import importlib.util
+
+    from gaitwarp.sim.gait_env import GaitEnvConfig
+
+    spec = importlib.util.spec_from_file_location("train_policy", cli.REPO / "scripts" / "train_policy.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    options = module._EnvOptions(GaitEnvConfig())
+    older = {k: v for k, v in dataclasses.asdict(GaitEnvConfig()).items() if k != "balance_feedback"}
+    options.load_state_dict(older)  # a checkpoint written before the option existed
+    with pytest.raises(SystemExit, match="balance_feedback"):
+        module._EnvOptions(GaitEnvConfig(balance_feedback=1.0)).load_state_dict(older)
