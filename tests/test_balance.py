@@ -156,7 +156,7 @@ def test_tuned_gains_keep_the_muscle_driven_model_up_longer(spec, reference):
                                      ConditionLayout.from_spec(spec), gains, phase, 1.5)
     without, with_feedback = upright[:4], upright[4:]
     assert torch.all(with_feedback > without)
-    assert with_feedback.mean() > without.mean() + 0.4  # measured: 1.33 s against 0.67 s
+    assert with_feedback.mean() > without.mean() + 0.4  # measured: 1.5 s (every agent to the end) against 0.67 s
 
 
 def test_tune_balance_writes_its_report(tmp_path):

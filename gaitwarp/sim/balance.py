@@ -35,9 +35,9 @@ GAIN_NAMES = (
 )
 """The feedback gains, in the order of a gains row [A, 10]."""
 
-TUNED_GAINS = (5.309, 2.212, 0.578, 3.324, 5.656, 0.792, -4.117, -2.915, 2.304, -1.874)
-"""Gains found by ``scripts/tune_balance.py --controller muscles`` with the shipped muscle network
-(reports/balance_feedback.json)."""
+TUNED_GAINS = (5.529, 2.535, 0.717, 2.068, 5.032, 0.241, -4.147, -1.072, 2.297, -2.573)
+"""Gains found by ``scripts/tune_balance.py --controller muscles`` with the shipped muscle network: a search
+from zero (reports/balance_feedback.json), refined over 8 start phases (reports/balance_feedback_refined.json)."""
 
 MAX_OFFSET = 0.6
 """Largest feedback offset of one target [rad]."""
