@@ -31,10 +31,8 @@ sys.path.insert(0, REPO)
 from gaitwarp.learn.checkpoint import load_checkpoint  # noqa: E402
 from gaitwarp.learn.samplers import ConditionSampler  # noqa: E402
 from gaitwarp.sim.conditions import ConditionLayout, Conditions  # noqa: E402
-from gaitwarp.sim.builder import build_model  # noqa: E402
-from gaitwarp.sim.gait_env import GaitEnvConfig, fallen_agents, policy_environment, steps_to_first_fall  # noqa: E402
+from gaitwarp.sim.gait_env import ideal_pd_steps_to_first_fall, policy_environment, steps_to_first_fall  # noqa: E402
 from gaitwarp.sim.reference_motion import ReferenceMotion  # noqa: E402
-from gaitwarp.sim.simulator import Simulator  # noqa: E402
 from gaitwarp.sim.usd_asset import load_usd_asset  # noqa: E402
 
 
@@ -74,28 +72,6 @@ def training_falls_per_agent_s(policy_path: str, spec, reference, layout, agents
     return float(torch.stack(falls).mean())
 
 
-def ideal_pd_upright_s(spec, reference, agents: int, seconds: float, device: str | None) -> float:
-    """Mean time upright [s] of healthy agents started at random phases of the reference cycle whose joints
-    track it with Newton's implicit PD actuators (kp of the skeleton file) instead of muscles."""
-    config = GaitEnvConfig()
-    sim = Simulator(build_model(spec, agents, device=device, pd_gain_scale=1.0))
-    torch_device = wp.device_to_torch(sim.device)
-    phase = torch.rand(agents, generator=torch.Generator(device=torch_device).manual_seed(0), device=torch_device)
-    q, qd = reference.pose(phase)
-    sim.reset(joint_q=q, joint_qd=qd)
-    control_dt = config.substeps * sim.config.dt
-    upright = torch.ones(agents, dtype=torch.bool, device=torch_device)
-    count = torch.zeros(agents, device=torch_device)
-    for _ in range(int(round(seconds / control_dt))):
-        phase = phase + control_dt / reference.cycle_duration()
-        sim.torch("joint_target_q")[:, 7:] = reference.pose(phase)[0][:, 7:]  # the pose at the step's end
-        for _ in range(config.substeps):
-            sim.step(muscles=False)
-        upright &= ~fallen_agents(sim, config)
-        count += upright
-    return float(count.mean()) * control_dt
-
-
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--policy", required=True, help="policy.pt written by scripts/train_policy.py")
@@ -124,7 +100,10 @@ def main(argv=None):
             report["mean_abs_action"] = float(magnitude[:-1].mean())
             report["max_mean_abs_action"] = float(magnitude[:-1].max())
             report["mean_abs_residual_rad"] = float(magnitude[:-1].mean()) * env.config.residual_scale
-    report["ideal_pd_mean_upright_s"] = ideal_pd_upright_s(spec, reference, args.agents, args.seconds, args.device)
+    phase = torch.rand(args.agents, generator=torch.Generator(device=torch_device).manual_seed(0), device=torch_device)
+    steps = int(round(args.seconds / env.control_dt))
+    report["ideal_pd_mean_upright_s"] = float(ideal_pd_steps_to_first_fall(
+        spec, reference, phase, steps, device=args.device).float().mean()) * env.control_dt
     report["training_episodes_falls_per_agent_s"] = training_falls_per_agent_s(
         args.policy, spec, reference, layout, 2 * args.agents, 2 * args.seconds, args.device)
     print(json.dumps(report, indent=1))

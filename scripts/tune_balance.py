@@ -31,38 +31,13 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
 
 from gaitwarp.learn.samplers import ConditionSampler  # noqa: E402
-from gaitwarp.sim.balance import GAIN_NAMES, TUNED_GAINS, BalanceFeedback  # noqa: E402
-from gaitwarp.sim.builder import build_model  # noqa: E402
+from gaitwarp.sim.balance import GAIN_NAMES, TUNED_GAINS  # noqa: E402
 from gaitwarp.sim.conditions import ConditionLayout, Conditions  # noqa: E402
-from gaitwarp.sim.gait_env import GaitEnvConfig, fallen_agents, policy_environment  # noqa: E402
+from gaitwarp.sim.gait_env import (GaitEnvConfig, ideal_pd_steps_to_first_fall, policy_environment,  # noqa: E402
+                                   steps_to_first_fall)
 from gaitwarp.sim.reference_motion import ReferenceMotion  # noqa: E402
-from gaitwarp.sim.simulator import Simulator  # noqa: E402
+from gaitwarp.sim.simulator import SimulatorConfig  # noqa: E402
 from gaitwarp.sim.usd_asset import load_usd_asset  # noqa: E402
-
-
-def upright_ideal_pd(spec, reference, gains: torch.Tensor, phase: torch.Tensor, seconds: float) -> torch.Tensor:
-    """Time upright [s] of healthy agents tracking reference + feedback with ideal PD, [A] (gains [A, 10])."""
-    config, agents = GaitEnvConfig(), gains.shape[0]
-    sim = Simulator(build_model(spec, agents, device="cpu", pd_gain_scale=1.0))
-    feedback = BalanceFeedback(spec, reference, torch.device("cpu"))
-    mass = wp.to_torch(sim.msm.model.body_mass).view(agents, -1)
-    q, qd = reference.pose(phase)
-    sim.reset(joint_q=q, joint_qd=qd)
-    control_dt = config.substeps * sim.config.dt
-    speed = torch.full((agents,), reference.speed())
-    upright, count = torch.ones(agents, dtype=torch.bool), torch.zeros(agents)
-    for _ in range(int(round(seconds / control_dt))):
-        phase = phase + control_dt / reference.cycle_duration()
-        target = reference.pose(phase)[0][:, 7:] + feedback.offsets(
-            sim.torch("body_q"), sim.torch("body_qd"), mass, phase, speed, gains)
-        sim.torch("joint_target_q")[:, 7:] = target
-        for _ in range(config.substeps):
-            sim.step(muscles=False)
-        upright &= ~fallen_agents(sim, config)
-        count += upright
-        if not upright.any():
-            break
-    return count * control_dt
 
 
 def upright_muscles(policy_path, spec, reference, layout, gains: torch.Tensor, phase: torch.Tensor,
@@ -79,15 +54,9 @@ def upright_muscles(policy_path, spec, reference, layout, gains: torch.Tensor, p
     q, qd = env._reference_pose()
     env.sim.reset(joint_q=q, joint_qd=qd)
     env.sim.eval_jacobians()
-    upright, count = torch.ones(agents, dtype=torch.bool), torch.zeros(agents)
     zero = torch.zeros((agents, env.num_actions))
-    with torch.no_grad():
-        for _ in range(int(round(seconds / env.control_dt))):
-            _, _, done, _ = env.step(zero)  # done = fallen (no time-outs here); fallen agents restart
-            upright &= ~done
-            count += upright
-            if not upright.any():
-                break
+    count = steps_to_first_fall(env, None, lambda obs: zero, int(round(seconds / env.control_dt)),
+                                lambda upright: not upright.any())
     return count * env.control_dt
 
 
@@ -116,7 +85,9 @@ def main(argv=None):
 
     def upright(gains, phase):
         if args.controller == "ideal-pd":
-            return upright_ideal_pd(spec, reference, gains, phase, args.seconds)
+            control_dt = GaitEnvConfig().substeps * SimulatorConfig().dt
+            return ideal_pd_steps_to_first_fall(spec, reference, phase, int(round(args.seconds / control_dt)),
+                                                device="cpu", balance_gains=gains) * control_dt
         return upright_muscles(args.policy, spec, reference, layout, gains, phase, args.seconds)
 
     rng = np.random.default_rng(args.seed)
@@ -141,12 +112,14 @@ def main(argv=None):
                         "sigma": sigma})
         print(f"generation {generation} ({time.time() - start:.0f} s): mean {fitness[0]:.3f} s, best "
               f"{fitness[order[0]]:.3f} s, best so far {best[0]:.3f} s", flush=True)
+    # The gains as the report (and TUNED_GAINS) keep them: the rollouts are sensitive to their last digits.
+    best_gains = np.round(best[1], 3)
     check = torch.rand(args.check_agents, generator=torch.Generator().manual_seed(args.seed + 1))
     held_out = {name: float(upright(torch.tensor(g, dtype=torch.float32).repeat(args.check_agents, 1), check).mean())
-                for name, g in (("zero_gains", np.zeros(len(GAIN_NAMES))), ("best_gains", best[1]))}
+                for name, g in (("zero_gains", np.zeros(len(GAIN_NAMES))), ("best_gains", best_gains))}
     report = {"controller": args.controller, "policy": os.path.relpath(args.policy, REPO) if args.controller == "muscles"
               else None, "init": args.init, "seconds": args.seconds, "phases": phases.tolist(),
-              "best_fitness_s": best[0], "gains": dict(zip(GAIN_NAMES, [round(float(g), 3) for g in best[1]])),
+              "best_fitness_s": best[0], "gains": dict(zip(GAIN_NAMES, best_gains.tolist())),
               "held_out_mean_upright_s": held_out, "check_agents": args.check_agents, "history": history,
               "command": "python scripts/tune_balance.py " + " ".join(sys.argv[1:] if argv is None else argv)}
     tmp = args.out + ".tmp"

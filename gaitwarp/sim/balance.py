@@ -23,7 +23,7 @@ from __future__ import annotations
 import torch
 
 from .reference_motion import ReferenceMotion, coordinate_layout
-from .rotations import torch_quat_rotate
+from .rotations import torch_heading, torch_quat_rotate, torch_to_heading_frame
 from .spec import MusculoskeletonSpec
 
 GAIN_NAMES = (
@@ -63,7 +63,6 @@ class BalanceFeedback:
         self._ankle_body = {s: spec.body_index(b) for s, b in ANKLE_BODIES.items()}
         self._strike = {s: reference.heel_strike_phase(spec, s) for s in ("R", "L")}
         self._target_count = int(q_start[-1]) + int(spec.joint_dof_count[-1]) - 7
-        self._forward = torch.tensor([0.0, 0.0, 1.0], device=device)
         self._up = torch.tensor([0.0, 1.0, 0.0], device=device)
 
     def right_stance(self, phase: torch.Tensor) -> torch.Tensor:
@@ -85,12 +84,10 @@ class BalanceFeedback:
             gains: Feedback gains in :data:`GAIN_NAMES` order, [A, 10] (or [10]).
         """
         pelvis = body_q[:, 0, 3:7]
-        forward = torch_quat_rotate(pelvis, self._forward.expand(pelvis.shape[0], 3))
-        yaw = torch.atan2(forward[:, 0], forward[:, 2])
-        cos, sin = torch.cos(yaw), torch.sin(yaw)
+        cos, sin = torch_heading(pelvis)
 
         def heading(v):  # world vectors [A, 3] -> heading frame
-            return torch.stack([cos * v[:, 0] - sin * v[:, 2], v[:, 1], sin * v[:, 0] + cos * v[:, 2]], dim=-1)
+            return torch_to_heading_frame(v, cos, sin)
 
         up = heading(torch_quat_rotate(pelvis, self._up.expand(pelvis.shape[0], 3)))
         pitch = torch.atan2(up[:, 2], up[:, 1])  # > 0: the pelvis leans forward
@@ -114,5 +111,5 @@ class BalanceFeedback:
                 (self._ankle[stance], g[8] * offset[:, 2] + g[9] * speed_error),
             )
             for column, value in terms:
-                out[:, column] += torch.where(on, value, torch.zeros_like(value))
+                out[:, column] += value * on
         return out.clamp(-MAX_OFFSET, MAX_OFFSET)

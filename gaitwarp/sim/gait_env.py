@@ -30,7 +30,7 @@ from .conditions import Conditions
 from .balance import TUNED_GAINS, BalanceFeedback
 from .muscle_control import MuscleNetworkController
 from .reference_motion import ReferenceMotion, leg_scale
-from .rotations import torch_quat_rotate, torch_quat_to_matrix
+from .rotations import torch_heading, torch_quat_rotate, torch_quat_to_matrix, torch_to_heading_frame
 from .simulator import Simulator, SimulatorConfig
 from .spec import MusculoskeletonSpec
 
@@ -120,7 +120,6 @@ class GaitEnv(VecEnv):
         self._head = spec.body_index(HEAD_BODY)
         self._feet = torch.tensor([spec.body_index(n) for n in FOOT_BODIES], device=self.device)
         # Constant vectors made once: a torch.tensor(list) per step would be a host-to-device copy per step.
-        self._forward = torch.tensor([0.0, 0.0, 1.0], device=self.device).expand(num_envs, 3)
         self._up = torch.tensor([0.0, 1.0, 0.0], device=self.device).expand(num_envs, 3)
         self._horizontal = torch.tensor([1.0, 0.0, 1.0], device=self.device)
         lo = {f: torch.as_tensor(self.msm.condition_layout.lower[f], dtype=torch.float32, device=self.device)
@@ -177,29 +176,16 @@ class GaitEnv(VecEnv):
         return torch.cat(parts, dim=1)
 
     # --- observation ---------------------------------------------------------------------------------------
-    def _heading(self, body_q):
-        """Pelvis heading (rotation about +y) as the (cos, sin) of its yaw, [A, 2]."""
-        q = body_q[:, 0, 3:7]
-        forward = torch_quat_rotate(q, self._forward)
-        yaw = torch.atan2(forward[:, 0], forward[:, 2])
-        return torch.cos(yaw), torch.sin(yaw)
-
-    def _to_heading_frame(self, v, cos, sin):
-        """Rotates world vectors [A, ..., 3] by -yaw about +y."""
-        c, s = cos.view(-1, *([1] * (v.ndim - 2))), sin.view(-1, *([1] * (v.ndim - 2)))
-        x, y, z = v[..., 0], v[..., 1], v[..., 2]
-        return torch.stack([c * x - s * z, y, s * x + c * z], dim=-1)
-
     def _observation(self) -> torch.Tensor:
         body_q, body_qd = self.sim.torch("body_q"), self.sim.torch("body_qd")
-        cos, sin = self._heading(body_q)
+        cos, sin = torch_heading(body_q[:, 0, 3:7])
         root = body_q[:, :1, :3] * self._horizontal
-        position = self._to_heading_frame(body_q[:, :, :3] - root, cos, sin)
+        position = torch_to_heading_frame(body_q[:, :, :3] - root, cos, sin)
         rot = torch_quat_to_matrix(body_q[:, :, 3:7])  # [A, B, 3, 3]
-        rot = self._to_heading_frame(rot.transpose(-1, -2), cos, sin).transpose(-1, -2)
+        rot = torch_to_heading_frame(rot.transpose(-1, -2), cos, sin).transpose(-1, -2)
         six_d = rot[..., :2].reshape(self.num_envs, -1)
-        velocity = self._to_heading_frame(body_qd[:, :, :3], cos, sin)
-        angular = self._to_heading_frame(body_qd[:, :, 3:], cos, sin)
+        velocity = torch_to_heading_frame(body_qd[:, :, :3], cos, sin)
+        angular = torch_to_heading_frame(body_qd[:, :, 3:], cos, sin)
         phase = 2.0 * math.pi * self.phase
         return torch.cat([
             position.reshape(self.num_envs, -1), six_d, velocity.reshape(self.num_envs, -1),
@@ -235,9 +221,9 @@ class GaitEnv(VecEnv):
         return {"head": r_head, "velocity": r_velocity, "step": r_step, "metabolic": r_metabolic}
 
     def _feet_relative(self, body_q):
-        cos, sin = self._heading(body_q)
+        cos, sin = torch_heading(body_q[:, 0, 3:7])
         feet = body_q[:, self._feet, :3] - body_q[:, :1, :3]
-        return self._to_heading_frame(feet, cos, sin)
+        return torch_to_heading_frame(feet, cos, sin)
 
     def fallen(self) -> torch.Tensor:
         """Agents that fell or diverged, [A] bool (:func:`fallen_agents`)."""
@@ -426,3 +412,36 @@ def steps_to_first_fall(env: GaitEnv, obs: torch.Tensor, act, steps: int, on_ste
                 break
     return count
 
+
+
+def ideal_pd_steps_to_first_fall(spec: MusculoskeletonSpec, reference: ReferenceMotion, phase: torch.Tensor, steps: int,
+                                 *, device: str | None = None, balance_gains: torch.Tensor | None = None) -> torch.Tensor:
+    """The muscles' yardstick: healthy agents started at ``phase`` [A] of the reference cycle whose joints track
+    it with Newton's implicit PD actuators (the skeleton file's kp) instead of muscles, plus the balance
+    feedback if ``balance_gains`` [A, 10] are given; returns each agent's control steps before its first fall
+    (:func:`fallen_agents`), [A] (``steps`` if it never fell)."""
+    config, agents = GaitEnvConfig(), phase.shape[0]
+    sim = Simulator(build_model(spec, agents, device=device, pd_gain_scale=1.0))
+    torch_device = wp.device_to_torch(sim.device)
+    q, qd = reference.pose(phase)
+    sim.reset(joint_q=q, joint_qd=qd)
+    control_dt = config.substeps * sim.config.dt
+    if balance_gains is not None:
+        feedback = BalanceFeedback(spec, reference, torch_device)
+        mass = wp.to_torch(sim.msm.model.body_mass).view(agents, -1)
+        speed = torch.full((agents,), reference.speed(), device=torch_device)
+    upright = torch.ones(agents, dtype=torch.bool, device=torch_device)
+    count = torch.zeros(agents, dtype=torch.long, device=torch_device)
+    for _ in range(steps):
+        phase = phase + control_dt / reference.cycle_duration()
+        target = reference.pose(phase)[0][:, 7:]  # the pose at the step's end
+        if balance_gains is not None:
+            target = target + feedback.offsets(sim.torch("body_q"), sim.torch("body_qd"), mass, phase, speed, balance_gains)
+        sim.torch("joint_target_q")[:, 7:] = target
+        for _ in range(config.substeps):
+            sim.step(muscles=False)
+        upright &= ~fallen_agents(sim, config)
+        count += upright
+        if not upright.any():
+            break
+    return count

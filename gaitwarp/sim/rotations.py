@@ -1,5 +1,5 @@
-"""Rotation helpers in NumPy (and two in torch, for the environment's per-step work), batched over leading axes;
-quaternions are (x, y, z, w) as in Newton and the spec."""
+"""Rotation helpers in NumPy (and a few in torch, for the environment's per-step work), batched over leading axes;
+quaternions are (x, y, z, w) as in Newton and the spec; +y is up."""
 
 from __future__ import annotations
 
@@ -89,3 +89,19 @@ def torch_quat_to_matrix(q: torch.Tensor) -> torch.Tensor:
         2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
         2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y),
     ], dim=-1).view(*q.shape[:-1], 3, 3)
+
+
+def torch_heading(q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(cos, sin) of the heading (yaw about +y) of unit quaternions q [A, 4], each [A]: where their +z faces."""
+    forward = torch.zeros_like(q[..., :3])  # made on q's device: no host-to-device copy per step
+    forward[..., 2] = 1.0
+    forward = torch_quat_rotate(q, forward)
+    yaw = torch.atan2(forward[..., 0], forward[..., 2])
+    return torch.cos(yaw), torch.sin(yaw)
+
+
+def torch_to_heading_frame(v: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
+    """Rotates world vectors v [A, ..., 3] by -yaw about +y (``cos``, ``sin`` [A] from :func:`torch_heading`)."""
+    c, s = cos.view(-1, *([1] * (v.ndim - 2))), sin.view(-1, *([1] * (v.ndim - 2)))
+    x, y, z = v[..., 0], v[..., 1], v[..., 2]
+    return torch.stack([c * x - s * z, y, s * x + c * z], dim=-1)
