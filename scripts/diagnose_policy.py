@@ -12,7 +12,10 @@ re-conditioning rounds; 2 x ``--agents`` agents for 2 x ``--seconds``) and repor
 and second, the ``episode/falls_per_agent_s`` of the training log: healthy agents at stride = cadence = 1
 are the harder case, slow gaits stay up longer. As a yardstick for the muscles it also tracks the
 reference cycle with ideal joint torques (Newton's implicit PD actuators at the skeleton file's kp, no
-muscles, no policy) from the same kind of start. Prints one JSON object.
+muscles, no policy) from the same kind of start. And it tells which way the agents fall: forward,
+backward or sideways, by where the head lies from the midpoint of the ankles (heading frame) at each
+agent's last control step upright. ``--balance-feedback`` runs the policy and the zero residuals with
+that multiple of the tuned balance feedback instead of the policy's own. Prints one JSON object.
 """
 
 from __future__ import annotations
@@ -30,18 +33,38 @@ sys.path.insert(0, REPO)
 
 from gaitwarp.learn.checkpoint import load_checkpoint  # noqa: E402
 from gaitwarp.learn.samplers import ConditionSampler  # noqa: E402
+from gaitwarp.sim.balance import ANKLE_BODIES  # noqa: E402
 from gaitwarp.sim.conditions import ConditionLayout, Conditions  # noqa: E402
 from gaitwarp.sim.gait_env import ideal_pd_steps_to_first_fall, policy_environment, steps_to_first_fall  # noqa: E402
 from gaitwarp.sim.reference_motion import ReferenceMotion  # noqa: E402
+from gaitwarp.sim.rotations import torch_heading, torch_to_heading_frame  # noqa: E402
 from gaitwarp.sim.usd_asset import load_usd_asset  # noqa: E402
 
 
-def upright_steps(env, act, steps: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Control steps each agent stays up before its first fall [A], and the mean |action| per action
-    dimension over the agents still up after the step [actions]."""
+def head_offset_from_ankles(env) -> torch.Tensor:
+    """Head minus the midpoint of the ankles, in each agent's heading frame (x lateral, z forward) [m], [A, 3]."""
+    body_q = env.sim.torch("body_q")
+    ankles = body_q[:, [env.spec.body_index(b) for b in ANKLE_BODIES.values()], :3].mean(1)
+    head = body_q[:, env.spec.body_index("Head"), :3]
+    return torch_to_heading_frame(head - ankles, *torch_heading(body_q[:, 0, 3:7]))
+
+
+def fall_directions(offset: torch.Tensor, fell: torch.Tensor) -> dict[str, int]:
+    """Counts of agents that fell ``forward``, ``backward`` or ``sideways`` (the larger horizontal component of
+    their head's offset [A, 3] from the ankles, heading frame) and of agents that did not (``upright``)."""
+    forward = offset[:, 2].abs() >= offset[:, 0].abs()
+    return {"forward": int((fell & forward & (offset[:, 2] > 0)).sum()),
+            "backward": int((fell & forward & (offset[:, 2] <= 0)).sum()),
+            "sideways": int((fell & ~forward).sum()), "upright": int((~fell).sum())}
+
+
+def upright_steps(env, act, steps: int) -> tuple[torch.Tensor, torch.Tensor, dict[str, int]]:
+    """Control steps each agent stays up before its first fall [A], the mean |action| per action dimension
+    over the agents still up after the step [actions], and :func:`fall_directions` of the first falls."""
     magnitude = torch.zeros(env.num_actions, device=env.device)
     samples = torch.zeros((), device=env.device)
-    last = {}
+    obs = env.reset()
+    last = {"offset": head_offset_from_ankles(env)}
 
     def act_and_keep(obs):
         last["actions"] = act(obs)
@@ -50,9 +73,11 @@ def upright_steps(env, act, steps: int) -> tuple[torch.Tensor, torch.Tensor]:
     def accumulate(up: torch.Tensor) -> None:
         magnitude.add_((last["actions"].abs() * up[:, None]).sum(0))
         samples.add_(up.sum())
+        # A fallen agent has restarted by now: keep the offset of its last step upright.
+        last["offset"] = torch.where(up[:, None], head_offset_from_ankles(env), last["offset"])
 
-    count = steps_to_first_fall(env, env.reset(), act_and_keep, steps, accumulate)
-    return count, magnitude / samples.clamp(min=1)
+    count = steps_to_first_fall(env, obs, act_and_keep, steps, accumulate)
+    return count, magnitude / samples.clamp(min=1), fall_directions(last["offset"], count < steps)
 
 
 def training_falls_per_agent_s(policy_path: str, spec, reference, layout, agents: int, seconds: float,
@@ -78,6 +103,8 @@ def main(argv=None):
     parser.add_argument("--device", default=None)
     parser.add_argument("--agents", type=int, default=24)
     parser.add_argument("--seconds", type=float, default=2.0)
+    parser.add_argument("--balance-feedback", type=float, default=None,
+                        help="multiple of the tuned balance feedback to run with (default: the policy's own)")
     args = parser.parse_args(argv)
     if not os.path.isfile(args.policy):
         parser.error(f"--policy {args.policy!r}: file not found")
@@ -85,21 +112,25 @@ def main(argv=None):
     reference = ReferenceMotion.from_bvh(spec)
     layout = ConditionLayout.from_spec(spec)
     torch_device = wp.device_to_torch(wp.get_device(args.device))
+    options = None if args.balance_feedback is None else {"balance_feedback": args.balance_feedback}
     report = {"policy": os.path.relpath(os.path.abspath(args.policy), REPO), "agents": args.agents}
     for name in ("policy", "zero_residuals"):
         # The same seed: both start from the same phases.
         env, policy = policy_environment(args.policy, spec, reference,
                                          Conditions.healthy(layout, args.agents, torch_device),
-                                         ConditionSampler(layout, device=torch_device), device=args.device)
+                                         ConditionSampler(layout, device=torch_device), device=args.device,
+                                         env_options=options)
         steps = int(round(args.seconds / env.control_dt))
         act = policy.act_inference if name == "policy" else (lambda obs: torch.zeros(
             (obs.shape[0], env.num_actions), device=obs.device))
-        count, magnitude = upright_steps(env, act, steps)
+        count, magnitude, directions = upright_steps(env, act, steps)
         report[f"{name}_mean_upright_s"] = float(count.float().mean()) * env.control_dt
+        report[f"{name}_falls"] = directions
         if name == "policy":
             report["mean_abs_action"] = float(magnitude[:-1].mean())
             report["max_mean_abs_action"] = float(magnitude[:-1].max())
             report["mean_abs_residual_rad"] = float(magnitude[:-1].mean()) * env.config.residual_scale
+    report["balance_feedback"] = env.config.balance_feedback
     phase = torch.rand(args.agents, generator=torch.Generator(device=torch_device).manual_seed(0), device=torch_device)
     steps = int(round(args.seconds / env.control_dt))
     report["ideal_pd_mean_upright_s"] = float(ideal_pd_steps_to_first_fall(

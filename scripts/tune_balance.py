@@ -46,8 +46,7 @@ def upright_muscles(policy_path, spec, reference, layout, gains: torch.Tensor, p
     zero residuals, balance feedback with ``gains`` [A, 10]), [A]."""
     agents = gains.shape[0]
     env, _ = policy_environment(policy_path, spec, reference, Conditions.healthy(layout, agents),
-                                ConditionSampler(layout), device="cpu")
-    env.config.balance_feedback = 1.0
+                                ConditionSampler(layout), device="cpu", env_options={"balance_feedback": 1.0})
     env.balance_gains = gains.clone()
     env.reset()
     env.phase = phase.clone()

@@ -4,6 +4,7 @@ import json
 
 import numpy as np
 import pytest
+import torch
 from pxr import Usd, UsdSkel
 
 from gaitwarp import cli
@@ -115,17 +116,34 @@ def test_diagnose_policy_compares_the_shipped_policy_with_zero_residuals(capsys)
     spec = importlib.util.spec_from_file_location("diagnose_policy", cli.REPO / "scripts" / "diagnose_policy.py")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
-    module.main(["--policy", str(cli.SHIPPED_POLICY), "--device", "cpu", "--agents", "2", "--seconds", "0.2"])
+    module.main(["--policy", str(cli.SHIPPED_POLICY), "--device", "cpu", "--agents", "2", "--seconds", "0.2",
+                 "--balance-feedback", "1"])
     out = capsys.readouterr().out
     report = json.loads(out[out.index("{"):out.rindex("}") + 1])
     for key in ("policy_mean_upright_s", "zero_residuals_mean_upright_s", "ideal_pd_mean_upright_s"):
         assert 0.0 <= report[key] <= 0.2 + 1e-6
+    assert report["balance_feedback"] == 1.0
+    for key in ("policy_falls", "zero_residuals_falls"):  # every agent counted once
+        assert set(report[key]) == {"forward", "backward", "sideways", "upright"} and sum(report[key].values()) == 2
     assert report["mean_abs_action"] > 0.0
     assert 0.0 <= report["training_episodes_falls_per_agent_s"] <= 30.0  # at most every agent every step
     from gaitwarp.learn.checkpoint import load_checkpoint
 
     residual_scale = load_checkpoint(str(cli.SHIPPED_POLICY))["env_config"]["residual_scale"]
     assert report["mean_abs_residual_rad"] == pytest.approx(residual_scale * report["mean_abs_action"])
+
+
+def test_fall_directions_reads_the_head_offset_of_fallen_agents():
+    """Forward / backward / sideways by the larger horizontal component of the head's offset; the upright are
+    counted apart whatever their offset."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("diagnose_policy", cli.REPO / "scripts" / "diagnose_policy.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    offset = torch.tensor([[0.1, 0.9, 0.8], [0.2, 0.5, -0.6], [-0.7, 0.4, 0.3], [0.6, 0.4, -0.2], [0.0, 1.6, 0.9]])
+    fell = torch.tensor([True, True, True, True, False])
+    assert module.fall_directions(offset, fell) == {"forward": 1, "backward": 1, "sideways": 2, "upright": 1}
 
 
 def test_resume_reads_env_options_newer_than_the_checkpoint_as_defaults():

@@ -372,14 +372,15 @@ def fallen_agents(sim: Simulator, config: GaitEnvConfig) -> torch.Tensor:
 
 
 def policy_environment(policy_path: str, spec: MusculoskeletonSpec, reference: ReferenceMotion, conditions: Conditions,
-                       sampler: ConditionSampler, *, device: str | None = None, seed: int = 1, as_trained: bool = False
-                       ) -> tuple[GaitEnv, ActorCritic]:
+                       sampler: ConditionSampler, *, device: str | None = None, seed: int = 1, as_trained: bool = False,
+                       env_options: dict | None = None) -> tuple[GaitEnv, ActorCritic]:
     """An environment for running an exported policy (``scripts/train_policy.py``'s ``policy.pt``): its muscle
     network in the substeps, the env options it was trained with, the given conditions (kept: no
     re-conditioning rounds), no time-outs; and the policy, checked against it.
 
     ``as_trained=True`` keeps the training's time-outs and re-conditioning rounds (ended agents get new
     anatomies at the export's curriculum level): the episodes whose statistics the training log shows.
+    ``env_options`` (:class:`GaitEnvConfig` fields) replace the trained ones, e.g. ``{"balance_feedback": 1.0}``.
     """
     payload = load_checkpoint(policy_path, map_location="cpu")
     torch_device = wp.device_to_torch(wp.get_device(device))
@@ -387,6 +388,7 @@ def policy_environment(policy_path: str, spec: MusculoskeletonSpec, reference: R
     if not as_trained:
         # The options the policy was trained with, but episodes that neither time out nor change anatomy.
         config = {**config, "horizon": 10 ** 9, "recondition_interval": 10 ** 9}
+    config = {**config, **(env_options or {})}
     env = GaitEnv(spec, conditions.agent_count, reference, load_muscle_network(payload, torch_device), sampler,
                   device=device, config=GaitEnvConfig(**config), seed=seed, conditions=conditions,
                   curriculum_level=float(payload.get("curriculum_level", 1.0)))
