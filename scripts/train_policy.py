@@ -142,12 +142,17 @@ def main(argv=None):
     parser.add_argument("--init-from", default=None,
                         help="a policy.pt export to start a new run from (e.g. assets/policy/policy.pt), when "
                              "<run> has no checkpoint yet")
+    parser.add_argument("--init-muscles-only", action="store_true",
+                        help="with --init-from: take only its muscle network; the policy and value start afresh at "
+                             "iteration 0 (e.g. for env options its residuals were not trained with)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--no-progress", action="store_true")
     parser.add_argument("--env", action="append", default=[], metavar="KEY=VALUE",
                         help="GaitEnvConfig option, e.g. --env pd_stiffness_scale=2 (repeatable)")
     parser.add_argument("--export-only", action="store_true", help="only write <run>/policy.pt from its checkpoint")
     args = parser.parse_args(argv)
+    if args.init_muscles_only and not args.init_from:
+        parser.error("--init-muscles-only needs --init-from")
     os.makedirs(args.run, exist_ok=True)
     checkpoint = os.path.join(args.run, "checkpoint.pt")
     if args.export_only:
@@ -199,12 +204,15 @@ def main(argv=None):
         print(f"resumed from {checkpoint} at iteration {trainer.iteration}", flush=True)
     elif init is not None:
         # Weights only: the optimisers' moments, the RNG streams and the muscle tuples start afresh.
-        trainer.actor_critic.load_state_dict(load_policy(init, args.init_from, env.num_obs, env.num_actions,
-                                                         torch_device).state_dict())
         network.load_state_dict(load_muscle_network(init, torch_device).state_dict())
-        trainer.iteration = int(init["iteration"])
-        curriculum(trainer, {})  # the anatomy level of that iteration
-        print(f"started from the weights of {args.init_from} (iteration {trainer.iteration})", flush=True)
+        if args.init_muscles_only:
+            print(f"started from the muscle network of {args.init_from}, a fresh policy", flush=True)
+        else:
+            trainer.actor_critic.load_state_dict(load_policy(init, args.init_from, env.num_obs, env.num_actions,
+                                                             torch_device).state_dict())
+            trainer.iteration = int(init["iteration"])
+            curriculum(trainer, {})  # the anatomy level of that iteration
+            print(f"started from the weights of {args.init_from} (iteration {trainer.iteration})", flush=True)
     trainer.learn(10 ** 9, time_budget_s=60.0 * args.minutes, log_path=os.path.join(args.run, "log.csv"),
                   checkpoint_path=checkpoint, checkpoint_every=25, progress=not args.no_progress)
     export_policy(checkpoint, os.path.join(args.run, "policy.pt"))

@@ -81,7 +81,7 @@ def test_export_usd_of_the_reference_walk_and_of_a_trial(tmp_path):
         cli.main(["export-usd", "--out", str(tmp_path / "x.usda")])
 
 
-def test_train_then_evaluate_from_the_command_line(tmp_path):
+def test_train_then_evaluate_from_the_command_line(tmp_path, capsys):
     """The ML engineer's path: a (tiny) training chunk, resumed once, then the evaluation report."""
     run = tmp_path / "run"
     args = ["train", "--device", "cpu", "--envs", "2", "--minutes", "0.02", "--steps-per-env", "2",
@@ -100,6 +100,14 @@ def test_train_then_evaluate_from_the_command_line(tmp_path):
     cli.main(args[:-2] + ["--init-from", str(run / "policy.pt"), "--run", str(tmp_path / "run2")])
     second = load_checkpoint(str(tmp_path / "run2" / "policy.pt"))
     assert second["iteration"] > export["iteration"] and second["env_config"]["pd_stiffness_scale"] == 2.0
+    # Only the muscle network: the iterations count from 1 again.
+    cli.main(args[:-2] + ["--init-from", str(run / "policy.pt"), "--init-muscles-only", "--run", str(tmp_path / "run3")])
+    first_row = (tmp_path / "run3" / "log.csv").read_text().splitlines()[1]
+    assert first_row.split(",")[0] == "1"
+    capsys.readouterr()
+    with pytest.raises(SystemExit):
+        cli.main(args + ["--init-muscles-only", "--run", str(tmp_path / "run4")])
+    assert "--init-muscles-only needs --init-from" in capsys.readouterr().err
     cli.main(["evaluate", "--policy", str(run / "policy.pt"), "--device", "cpu", "--agents", "1", "--seconds", "0.2",
               "--out", str(tmp_path / "reports")])
     report = json.loads((tmp_path / "reports" / "policy_eval.json").read_text())
