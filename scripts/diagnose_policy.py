@@ -33,20 +33,19 @@ sys.path.insert(0, REPO)
 
 from gaitwarp.learn.checkpoint import load_checkpoint  # noqa: E402
 from gaitwarp.learn.samplers import ConditionSampler  # noqa: E402
-from gaitwarp.sim.balance import ANKLE_BODIES  # noqa: E402
 from gaitwarp.sim.conditions import ConditionLayout, Conditions  # noqa: E402
-from gaitwarp.sim.gait_env import ideal_pd_steps_to_first_fall, policy_environment, steps_to_first_fall  # noqa: E402
+from gaitwarp.sim.gait_env import (FOOT_BODIES, HEAD_BODY, ideal_pd_steps_to_first_fall, policy_environment,  # noqa: E402
+                                   steps_to_first_fall)
 from gaitwarp.sim.reference_motion import ReferenceMotion  # noqa: E402
 from gaitwarp.sim.rotations import torch_heading, torch_to_heading_frame  # noqa: E402
 from gaitwarp.sim.usd_asset import load_usd_asset  # noqa: E402
 
 
-def head_offset_from_ankles(env) -> torch.Tensor:
-    """Head minus the midpoint of the ankles, in each agent's heading frame (x lateral, z forward) [m], [A, 3]."""
-    body_q = env.sim.torch("body_q")
-    ankles = body_q[:, [env.spec.body_index(b) for b in ANKLE_BODIES.values()], :3].mean(1)
-    head = body_q[:, env.spec.body_index("Head"), :3]
-    return torch_to_heading_frame(head - ankles, *torch_heading(body_q[:, 0, 3:7]))
+def head_offset_from_ankles(body_q: torch.Tensor, head: int, ankles: list[int]) -> torch.Tensor:
+    """Head minus the midpoint of the ankles (body indices), in each agent's heading frame (x lateral, z forward)
+    [m], [A, 3], from body poses [A, B, 7]."""
+    midpoint = body_q[:, ankles, :3].mean(1)
+    return torch_to_heading_frame(body_q[:, head, :3] - midpoint, *torch_heading(body_q[:, 0, 3:7]))
 
 
 def fall_directions(offset: torch.Tensor, fell: torch.Tensor) -> dict[str, int]:
@@ -64,7 +63,9 @@ def upright_steps(env, act, steps: int) -> tuple[torch.Tensor, torch.Tensor, dic
     magnitude = torch.zeros(env.num_actions, device=env.device)
     samples = torch.zeros((), device=env.device)
     obs = env.reset()
-    last = {"offset": head_offset_from_ankles(env)}
+    body_q = env.sim.torch("body_q")  # a view: it follows the simulation
+    head, ankles = env.spec.body_index(HEAD_BODY), [env.spec.body_index(b) for b in FOOT_BODIES]
+    last = {"offset": head_offset_from_ankles(body_q, head, ankles)}
 
     def act_and_keep(obs):
         last["actions"] = act(obs)
@@ -74,7 +75,7 @@ def upright_steps(env, act, steps: int) -> tuple[torch.Tensor, torch.Tensor, dic
         magnitude.add_((last["actions"].abs() * up[:, None]).sum(0))
         samples.add_(up.sum())
         # A fallen agent has restarted by now: keep the offset of its last step upright.
-        last["offset"] = torch.where(up[:, None], head_offset_from_ankles(env), last["offset"])
+        last["offset"] = torch.where(up[:, None], head_offset_from_ankles(body_q, head, ankles), last["offset"])
 
     count = steps_to_first_fall(env, obs, act_and_keep, steps, accumulate)
     return count, magnitude / samples.clamp(min=1), fall_directions(last["offset"], count < steps)
@@ -132,7 +133,6 @@ def main(argv=None):
             report["mean_abs_residual_rad"] = float(magnitude[:-1].mean()) * env.config.residual_scale
     report["balance_feedback"] = env.config.balance_feedback
     phase = torch.rand(args.agents, generator=torch.Generator(device=torch_device).manual_seed(0), device=torch_device)
-    steps = int(round(args.seconds / env.control_dt))
     report["ideal_pd_mean_upright_s"] = float(ideal_pd_steps_to_first_fall(
         spec, reference, phase, steps, device=args.device).float().mean()) * env.control_dt
     report["training_episodes_falls_per_agent_s"] = training_falls_per_agent_s(
