@@ -1,7 +1,8 @@
 """The ``gaitwarp`` command: one subcommand per workflow.
 
     gaitwarp import TRIAL.c3d --static STATIC.c3d --out out/trial     # real gait in: M, conditions, plots
-    gaitwarp export-usd --c3d TRIAL.c3d --static STATIC.c3d --out walk.usda
+    gaitwarp import WALK.bvh --out out/walk                           # a BVH walk (--cyclic: one cycle)
+    gaitwarp export-usd --c3d TRIAL.c3d --static STATIC.c3d --out walk.usda     # or --bvh WALK.bvh
     gaitwarp export-usd --reference --stride 1.1 --cadence 0.9 --out ref.usda
     gaitwarp simulate --agents 8 --seconds 2 --out out/sim            # PD-held standing, or --policy
     gaitwarp demo --out out/demo                                      # the shipped trial, end to end
@@ -52,13 +53,24 @@ def _spec():
     return load_usd_asset()
 
 
-def _import(args_c3d: str, args_static: str):
-    from .gait import import_trial
+def _import(trial: str, static: str | None = None, cyclic: bool = False):
+    """A C3D trial (with its static trial) or a BVH walk as an :class:`~gaitwarp.gait.ImportedGait`."""
+    from .gait import import_bvh, import_trial
 
-    for path, what in ((args_c3d, "trial"), (args_static, "static trial")):
-        if not os.path.isfile(path):
+    kind = Path(trial).suffix.lower()
+    if kind not in (".c3d", ".bvh"):
+        raise SystemExit(f"gaitwarp: trial {trial!r}: expected a .c3d marker trial or a .bvh walk")
+    if kind == ".c3d" and static is None:
+        raise SystemExit(f"gaitwarp: trial {trial!r}: a C3D trial needs --static STATIC.c3d (the standing trial)")
+    for path, what in ((trial, "trial"), (static, "static trial")):
+        if path is not None and not os.path.isfile(path):
             raise SystemExit(f"gaitwarp: {what} {path!r}: file not found")
-    return import_trial(args_c3d, args_static, _spec())
+    try:
+        if kind == ".bvh":
+            return import_bvh(trial, _spec(), cyclic=cyclic)
+        return import_trial(trial, static, _spec())
+    except ValueError as e:
+        raise SystemExit(f"gaitwarp: {e}") from None
 
 
 def _trial_curves(spec, gait, side: str):
@@ -81,34 +93,42 @@ def _reference_curves(spec, reference, stride: float, cadence: float, side: str)
     return sagittal_angles(spec, q.numpy(), side)
 
 
-@subcommand("import", "read a C3D walking trial, fit the model, write the gait representation and plots")
-@_options(lambda p: (p.add_argument("c3d", help="dynamic (walking) trial"),
-                     p.add_argument("--static", required=True, help="static (standing) calibration trial"),
+@subcommand("import", "read a C3D walking trial or a BVH walk, fit the model, write the gait representation and plots")
+@_options(lambda p: (p.add_argument("trial", help="dynamic (walking) C3D trial, or a BVH walk in the skeleton's joint names"),
+                     p.add_argument("--static", help="static (standing) calibration trial (C3D only)"),
+                     p.add_argument("--cyclic", action="store_true",
+                                    help="the BVH file holds exactly one gait cycle (as assets/motion/walk.bvh)"),
                      p.add_argument("--out", default="out/trial", help="output folder")))
 def cmd_import(args) -> None:
     from .gait.angles import band_fraction, plot_sagittal
 
     start = time.perf_counter()
-    gait = _import(args.c3d, args.static)
+    gait = _import(args.trial, args.static, args.cyclic)
     spec = _spec()
     os.makedirs(args.out, exist_ok=True)
     side = "L" if gait.start_foot == "left" else "R"
     curves = _trial_curves(spec, gait, side)
     np.save(os.path.join(args.out, "gait_M.npy"), gait.M)
-    summary = {"c3d": args.c3d, "stride": gait.stride, "cadence": gait.cadence, "stride_length_m": gait.stride_length,
+    summary = {"trial": args.trial, "stride": gait.stride, "cadence": gait.cadence, "stride_length_m": gait.stride_length,
                "cycle_duration_s": gait.cycle_duration, "skeleton_scales": gait.skeleton_scales,
-               "marker_rms_mm": gait.marker_rms_mm, "normative_band_fraction": {j: band_fraction(c, j) for j, c in curves.items()},
-               "seconds": time.perf_counter() - start}
+               "heel_strike_s": {k: v.tolist() for k, v in gait.heel_strike_time.items()},
+               "normative_band_fraction": {j: band_fraction(c, j) for j, c in curves.items()}, "notes": gait.notes}
+    if gait.marker_rms_mm:
+        summary["marker_rms_mm"] = gait.marker_rms_mm
+    summary["seconds"] = time.perf_counter() - start
     with open(os.path.join(args.out, "gait.json"), "w") as f:
         json.dump(summary, f, indent=2)
     plot_sagittal({f"trial ({gait.start_foot} leg)": curves}, os.path.join(args.out, "joint_angles.png"),
-                  title=os.path.basename(args.c3d))
-    print(f"stride {gait.stride:.3f}, cadence {gait.cadence:.3f}, mean marker RMS "
-          f"{np.mean(list(gait.marker_rms_mm.values())):.1f} mm; wrote {args.out}/gait.json, gait_M.npy, joint_angles.png")
+                  title=os.path.basename(args.trial))
+    fit = (f", mean marker RMS {np.mean(list(gait.marker_rms_mm.values())):.1f} mm" if gait.marker_rms_mm else "")
+    print(f"stride {gait.stride:.3f}, cadence {gait.cadence:.3f}{fit}; wrote {args.out}/gait.json, gait_M.npy, "
+          "joint_angles.png")
 
 
 @subcommand("export-usd", "write an imported trial or the reference walk as animated USD (UsdSkel + muscles)")
 @_options(lambda p: (p.add_argument("--c3d", help="dynamic trial to export"), p.add_argument("--static"),
+                     p.add_argument("--bvh", help="BVH walk to export"),
+                     p.add_argument("--cyclic", action="store_true", help="the BVH file holds exactly one gait cycle"),
                      p.add_argument("--reference", action="store_true", help="export the reference cycle instead"),
                      p.add_argument("--stride", type=float, default=1.0), p.add_argument("--cadence", type=float, default=1.0),
                      p.add_argument("--cycles", type=int, default=2), p.add_argument("--out", default="out/walk.usda")))
@@ -118,12 +138,14 @@ def cmd_export_usd(args) -> None:
     spec = _spec()
     if args.reference:
         recording = _reference_recording(spec, args.stride, args.cadence, args.cycles)
-    elif args.c3d and args.static:
-        gait = _import(args.c3d, args.static)
+    elif args.c3d or args.bvh:
+        if args.c3d and args.bvh:
+            raise SystemExit("gaitwarp export-usd: give one of --c3d and --bvh")
+        gait = _import(args.c3d, args.static) if args.c3d else _import(args.bvh, cyclic=args.cyclic)
         fps = 1.0 / float(np.median(np.diff(gait.frame_time)))
         recording = GaitRecording.from_joint_q(spec, gait.joint_q, fps, name="trial")
     else:
-        raise SystemExit("gaitwarp export-usd: give --c3d and --static, or --reference")
+        raise SystemExit("gaitwarp export-usd: give --c3d and --static, --bvh, or --reference")
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     write_gait_usd(args.out, spec, [recording])
     print(f"wrote {args.out} ({recording.frame_count} frames at {recording.fps:g} fps)")

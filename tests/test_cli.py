@@ -77,8 +77,31 @@ def test_export_usd_of_the_reference_walk_and_of_a_trial(tmp_path):
     for name in ("ref.usda", "trial.usdc"):
         stage = Usd.Stage.Open(str(tmp_path / name))
         assert any(p.IsA(UsdSkel.Animation) for p in stage.Traverse()), name
-    with pytest.raises(SystemExit, match="give --c3d and --static, or --reference"):
+    with pytest.raises(SystemExit, match="give --c3d and --static, --bvh, or --reference"):
         cli.main(["export-usd", "--out", str(tmp_path / "x.usda")])
+
+
+def test_import_and_export_of_a_bvh_walk(tmp_path, capsys):
+    """The animator's path: a BVH walk in, its gait and plot out, and the walk as USD."""
+    walk = str(cli.REPO / "assets" / "motion" / "walk.bvh")
+    cli.main(["import", walk, "--cyclic", "--out", str(tmp_path)])
+    summary = json.loads((tmp_path / "gait.json").read_text())
+    # The shipped walk is the reference cycle itself: cadence 1, stride 1 at its own leg length (within 1 %).
+    assert summary["cadence"] == pytest.approx(1.0, abs=1e-6) and summary["stride"] == pytest.approx(1.0, abs=0.01)
+    assert "marker_rms_mm" not in summary and len(summary["heel_strike_s"]["left"]) == 3
+    assert np.load(tmp_path / "gait_M.npy").shape == (60, 101)
+    assert (tmp_path / "joint_angles.png").stat().st_size > 10_000
+    cli.main(["export-usd", "--bvh", walk, "--cyclic", "--out", str(tmp_path / "walk.usda")])
+    stage = Usd.Stage.Open(str(tmp_path / "walk.usda"))
+    # Three copies of the 132-frame cycle at the file's 120 Hz.
+    assert stage.GetEndTimeCode() - stage.GetStartTimeCode() == 3 * 132 - 1
+    assert stage.GetTimeCodesPerSecond() == pytest.approx(120.0)
+    with pytest.raises(SystemExit, match="1 left heel strike.*--cyclic"):
+        cli.main(["import", walk, "--out", str(tmp_path)])
+    with pytest.raises(SystemExit, match="needs --static"):
+        cli.main(["import", str(cli.SHIPPED_TRIAL), "--out", str(tmp_path)])
+    with pytest.raises(SystemExit, match=r"expected a \.c3d marker trial or a \.bvh walk"):
+        cli.main(["import", str(tmp_path / "gait.json"), "--out", str(tmp_path)])
 
 
 def test_train_then_evaluate_from_the_command_line(tmp_path, capsys):

@@ -268,15 +268,17 @@ class ImportedGait:
     measured_cycle_count: int
     """Measured cycles in M (the rest repeat them)."""
     marker_rms_mm: dict[str, float]
-    """Dynamic IK residual RMS per marker [mm]."""
-    calibration: SkeletonCalibration = dataclasses.field(repr=False)
-    """The static calibration."""
-    ik: IKResult = dataclasses.field(repr=False)
-    """The dynamic IK."""
+    """Dynamic IK residual RMS per marker [mm] (empty for a BVH import)."""
+    calibration: SkeletonCalibration | None = dataclasses.field(repr=False)
+    """The static calibration (None for a BVH import)."""
+    ik: IKResult | None = dataclasses.field(repr=False)
+    """The dynamic IK (None for a BVH import)."""
     notes: list[str] = dataclasses.field(default_factory=list)
     """What the import had to approximate (clipped scales, repeated cycles, ratios outside the ranges)."""
     seconds: dict[str, float] = dataclasses.field(default_factory=dict)
     """Wall time per stage [s]."""
+    source: str = ""
+    """The file it was imported from."""
 
     @property
     def conditions(self) -> dict[str, float]:
@@ -290,15 +292,85 @@ class ImportedGait:
                  f"{self.start_foot} heel strike(s) at {np.round(self.cycle_time, 3).tolist()} s",
                  "heel strikes [s]: " + ", ".join(f"{k} {np.round(v, 3).tolist()}"
                                                   for k, v in self.heel_strike_time.items()),
-                 f"IK marker RMS mean {np.mean(list(self.marker_rms_mm.values())):.1f} mm, max "
-                 f"{max(self.marker_rms_mm.values()):.1f} mm ({max(self.marker_rms_mm, key=self.marker_rms_mm.get)})",
-                 self.calibration.summary()]
+                 ]
+        if self.marker_rms_mm:
+            lines.append(f"IK marker RMS mean {np.mean(list(self.marker_rms_mm.values())):.1f} mm, max "
+                         f"{max(self.marker_rms_mm.values()):.1f} mm "
+                         f"({max(self.marker_rms_mm, key=self.marker_rms_mm.get)})")
+        if self.calibration is not None:
+            lines.append(self.calibration.summary())
+        else:
+            lines.append("segment lengths [m]: " + ", ".join(f"{k} {v:.4f}" for k, v in self.segment_length.items()))
         lines += [f"note: {n}" for n in self.notes]
         return "\n".join(lines)
 
 
 def _as_trial(x: str | os.PathLike | MarkerTrial) -> MarkerTrial:
     return x if isinstance(x, MarkerTrial) else read_c3d(x)
+
+
+def check_cut_options(start_foot: str, cycle_count: int, samples_per_cycle: int) -> None:
+    """Raises ``ValueError`` for options :func:`represent_gait` cannot cut a gait with."""
+    if start_foot not in ("left", "right", "auto"):
+        raise ValueError(f"start_foot must be one of 'left', 'right', 'auto', got {start_foot!r}")
+    if cycle_count < 1 or samples_per_cycle < 2:
+        raise ValueError(f"cycle_count must be >= 1 and samples_per_cycle >= 2, got {cycle_count}, {samples_per_cycle}")
+
+
+def represent_gait(spec: MusculoskeletonSpec, joint_q: np.ndarray, frame_time: np.ndarray, events: GaitEvents,
+                   length_ratio: float, length_ratio_clipped: float, reference: ReferenceMotion | None, *,
+                   start_foot: str, cycle_count: int, samples_per_cycle: int, source: str) -> dict:
+    """Cuts the cycles of a walk on the measured skeleton and derives M and the gait ratios (module docstring).
+
+    Args:
+        spec: The skeleton.
+        joint_q: Joint coordinates per frame on the measured skeleton, walking along +z, [F, C].
+        frame_time: Time of each frame [s], [F].
+        events: Its gait events.
+        length_ratio: L of the measured skeleton.
+        length_ratio_clipped: L of the clipped (condition) skeleton.
+        reference: The reference cycle the ratios refer to; ``ReferenceMotion.from_bvh(spec)`` if None.
+        start_foot, cycle_count, samples_per_cycle: As :func:`import_trial` takes them.
+        source: The trial's name in messages.
+
+    Returns:
+        The :class:`ImportedGait` fields ``M``, ``stride``, ``cadence``, ``stride_length``, ``cycle_duration``,
+        ``root_scale``, ``start_foot``, ``cycle_time``, ``measured_cycle_count`` and ``notes`` (repeated
+        cycles, ratios outside the condition ranges).
+    """
+    if start_foot == "auto":
+        start_foot = max(("left", "right"), key=lambda s: (len(events.heel_strike[s]), s == "left"))
+    strikes = events.heel_strike[start_foot]
+    if len(strikes) < 2:
+        other = events.heel_strike["right" if start_foot == "left" else "left"]
+        raise ValueError(f"{source}: {len(strikes)} {start_foot} heel strike(s) found "
+                         f"(at {np.round(strikes, 3).tolist()} s); a gait cycle needs two "
+                         f"(other foot: {np.round(other, 3).tolist()} s)")
+    samples, measured = cut_cycles(joint_q, frame_time, strikes, cycle_count=cycle_count,
+                                   samples_per_cycle=samples_per_cycle)
+    cycle_time = strikes[:measured + 1]
+    S = samples_per_cycle
+    travel = [np.linalg.norm(samples[(j + 1) * S, [0, 2]] - samples[j * S, [0, 2]]) for j in range(measured)]
+    stride_length = float(np.mean(travel))
+    cycle_duration = float(np.mean(np.diff(cycle_time)))
+    reference = reference if reference is not None else ReferenceMotion.from_bvh(spec)
+    root_scale = length_ratio_clipped / length_ratio
+    stride = stride_length / (reference.stride_length * length_ratio)
+    cadence = reference.cycle_duration_ref / cycle_duration
+    samples[:, 0:3] *= root_scale
+    notes = []
+    if measured < cycle_count:
+        notes.append(f"the trial holds {measured} full {start_foot} cycle(s); M repeats it to fill {cycle_count}")
+        warnings.warn(f"{source}: {measured} full {start_foot} gait cycle(s) measured; M repeats it to fill "
+                      f"{cycle_count} cycles", UserWarning, stacklevel=3)
+    ranges = {r.name: (r.lower, r.upper) for r in spec.condition_ranges if r.kind == "gait"}
+    for name, value in (("stride", stride), ("cadence", cadence)):
+        lo, hi = ranges.get(name, (-np.inf, np.inf))
+        if not lo <= value <= hi:
+            notes.append(f"{name} ratio {value:.3f} is outside the condition range [{lo}, {hi}]")
+    return dict(M=encode_gait(spec, samples), stride=float(stride), cadence=float(cadence),
+                stride_length=stride_length, cycle_duration=cycle_duration, root_scale=float(root_scale),
+                start_foot=start_foot, cycle_time=cycle_time, measured_cycle_count=measured, notes=notes)
 
 
 def import_trial(dynamic_c3d: str | os.PathLike | MarkerTrial, static_c3d: str | os.PathLike | MarkerTrial,
@@ -315,10 +387,7 @@ def import_trial(dynamic_c3d: str | os.PathLike | MarkerTrial, static_c3d: str |
         cycle_count: Cycles in M.
         samples_per_cycle: Phase samples per cycle.
     """
-    if start_foot not in ("left", "right", "auto"):
-        raise ValueError(f"start_foot must be one of 'left', 'right', 'auto', got {start_foot!r}")
-    if cycle_count < 1 or samples_per_cycle < 2:
-        raise ValueError(f"cycle_count must be >= 1 and samples_per_cycle >= 2, got {cycle_count}, {samples_per_cycle}")
+    check_cut_options(start_foot, cycle_count, samples_per_cycle)
     seconds = {}
     t0 = time.perf_counter()
     dynamic, static = _as_trial(dynamic_c3d), _as_trial(static_c3d)
@@ -332,52 +401,15 @@ def import_trial(dynamic_c3d: str | os.PathLike | MarkerTrial, static_c3d: str |
     seconds["ik"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     events = detect_gait_events(dynamic)
-    if start_foot == "auto":
-        start_foot = max(("left", "right"), key=lambda s: (len(events.heel_strike[s]), s == "left"))
-    strikes = events.heel_strike[start_foot]
-    if len(strikes) < 2:
-        other = events.heel_strike["right" if start_foot == "left" else "left"]
-        raise ValueError(f"{dynamic.path or 'trial'}: {len(strikes)} {start_foot} heel strike(s) found "
-                         f"(at {np.round(strikes, 3).tolist()} s); a gait cycle needs two "
-                         f"(other foot: {np.round(other, 3).tolist()} s)")
-    frame_time = dynamic.frame_time
-    samples, measured = cut_cycles(ik.joint_q, frame_time, strikes, cycle_count=cycle_count,
-                                   samples_per_cycle=samples_per_cycle)
-    cycle_time = strikes[:measured + 1]
-    S = samples_per_cycle
-    travel = [np.linalg.norm(samples[(j + 1) * S, [0, 2]] - samples[j * S, [0, 2]]) for j in range(measured)]
-    stride_length = float(np.mean(travel))
-    cycle_duration = float(np.mean(np.diff(cycle_time)))
-
-    reference = reference if reference is not None else ReferenceMotion.from_bvh(spec)
-    length = calibration.length_ratio
-    root_scale = calibration.length_ratio_clipped / length
-    stride = stride_length / (reference.stride_length * length)
-    cadence = reference.cycle_duration_ref / cycle_duration
-
-    scaled = samples.copy()
-    scaled[:, 0:3] *= root_scale
-    M = encode_gait(spec, scaled)
+    cut = represent_gait(spec, ik.joint_q, dynamic.frame_time, events, calibration.length_ratio,
+                         calibration.length_ratio_clipped, reference, start_foot=start_foot, cycle_count=cycle_count,
+                         samples_per_cycle=samples_per_cycle, source=dynamic.path or "trial")
     seconds["represent"] = time.perf_counter() - t0
-
-    notes = []
-    for name, (value, clipped) in calibration.clipped.items():
-        notes.append(f"skeleton scale {name} {value:.3f} clipped to {clipped:.3f} (condition range)")
-    if measured < cycle_count:
-        notes.append(f"the trial holds {measured} full {start_foot} cycle(s); M repeats it to fill {cycle_count}")
-    ranges = {r.name: (r.lower, r.upper) for r in spec.condition_ranges if r.kind == "gait"}
-    for name, value in (("stride", stride), ("cadence", cadence)):
-        lo, hi = ranges.get(name, (-np.inf, np.inf))
-        if not lo <= value <= hi:
-            notes.append(f"{name} ratio {value:.3f} is outside the condition range [{lo}, {hi}]")
-    if measured < cycle_count:
-        warnings.warn(f"{dynamic.path or 'trial'}: {measured} full {start_foot} gait cycle(s) measured; M repeats "
-                      f"it to fill {cycle_count} cycles", UserWarning, stacklevel=2)
-    return ImportedGait(M=M, stride=float(stride), cadence=float(cadence), stride_length=stride_length,
-                        cycle_duration=cycle_duration, skeleton_scales=dict(calibration.scales),
+    notes = [f"skeleton scale {name} {value:.3f} clipped to {clipped:.3f} (condition range)"
+             for name, (value, clipped) in calibration.clipped.items()] + cut.pop("notes")
+    return ImportedGait(**cut, skeleton_scales=dict(calibration.scales),
                         skeleton_scales_measured=dict(calibration.scales_measured),
-                        segment_length=dict(calibration.segment_length), root_scale=float(root_scale),
-                        joint_q=ik.joint_q, frame_time=frame_time, heel_strike_time=events.heel_strike,
-                        toe_off_time=events.toe_off, start_foot=start_foot, cycle_time=cycle_time,
-                        measured_cycle_count=measured, marker_rms_mm=dict(ik.marker_rms_mm),
-                        calibration=calibration, ik=ik, notes=notes, seconds=seconds)
+                        segment_length=dict(calibration.segment_length), joint_q=ik.joint_q,
+                        frame_time=dynamic.frame_time, heel_strike_time=events.heel_strike,
+                        toe_off_time=events.toe_off, marker_rms_mm=dict(ik.marker_rms_mm), calibration=calibration,
+                        ik=ik, notes=notes, seconds=seconds, source=dynamic.path or "")
