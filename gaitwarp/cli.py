@@ -347,13 +347,22 @@ def cmd_demo(args) -> None:
         recordings.append(simulated["recording"])
     write_gait_usd(os.path.join(args.out, "walks.usda"), spec, recordings)
     comparison = {j: float(np.sqrt(np.mean((trial[j] - walk[j]) ** 2))) for j in trial}
+    if simulated is not None:
+        # The simulated walk covers the phases its agent walked before any fall: compared where it has samples.
+        sim_curves = simulated["curves"]
+        covered = {j: np.isfinite(sim_curves[j]) for j in trial}
+        simulated["rms_vs_trial"] = {j: float(np.sqrt(np.mean((trial[j] - sim_curves[j])[covered[j]] ** 2)))
+                                     if covered[j].any() else None for j in trial}
+        simulated["cycle_covered"] = {j: float(covered[j].mean()) for j in trial}
     report = {"stride": gait.stride, "cadence": gait.cadence, "skeleton_scales": gait.skeleton_scales,
-              "joint_rms_difference_deg": comparison,
+              "joint_rms_difference_deg": {"trial_vs_reference": comparison, "trial_vs_simulated":
+                                           None if simulated is None else simulated["rms_vs_trial"]},
               "normative_band_fraction": {"trial": {j: band_fraction(c, j) for j, c in trial.items()},
                                           "reference": {j: band_fraction(c, j) for j, c in walk.items()}},
               "simulated": None if simulated is None else {
                   "policy": os.path.relpath(SHIPPED_POLICY, REPO), "walked_s": simulated["walked_s"],
                   "fell_after_s": simulated["fell_after_s"],
+                  "cycle_covered_fraction": simulated["cycle_covered"],
                   "normative_band_fraction": {j: band_fraction(c, j) for j, c in simulated["curves"].items()}},
               "seconds": time.perf_counter() - start}
     with open(os.path.join(args.out, "demo.json"), "w") as f:

@@ -32,8 +32,9 @@ def test_import_writes_the_gait_and_plot(tmp_path):
 def test_demo_writes_plots_usd_and_report(tmp_path):
     cli.main(["demo", "--out", str(tmp_path)])
     report = json.loads((tmp_path / "demo.json").read_text())
-    assert set(report["joint_rms_difference_deg"]) == {"hip", "knee", "ankle"}
-    assert all(v < 20.0 for v in report["joint_rms_difference_deg"].values())
+    rms = report["joint_rms_difference_deg"]
+    assert set(rms["trial_vs_reference"]) == {"hip", "knee", "ankle"}
+    assert all(v < 20.0 for v in rms["trial_vs_reference"].values())
     stage = Usd.Stage.Open(str(tmp_path / "walks.usda"))
     skeletons = [p for p in stage.Traverse() if p.IsA(UsdSkel.Skeleton)]
     # The real trial, the reference walk and the shipped policy's simulated walk side by side.
@@ -42,6 +43,10 @@ def test_demo_writes_plots_usd_and_report(tmp_path):
     assert simulated["policy"] == "assets/policy/policy.pt"
     assert 0.0 < simulated["walked_s"] <= cli.DEMO_WALK_SECONDS
     assert set(simulated["normative_band_fraction"]) == {"hip", "knee", "ankle"}
+    # The simulated walk is compared with the trial over the part of the cycle it covered before any fall.
+    for joint, covered in simulated["cycle_covered_fraction"].items():
+        assert 0.0 < covered <= 1.0
+        assert 0.0 < rms["trial_vs_simulated"][joint] < 90.0
     assert (tmp_path / "joint_angles.png").exists()
 
 
