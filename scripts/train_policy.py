@@ -98,13 +98,21 @@ def env_config_from(options: list[str], base: dict | None = None) -> GaitEnvConf
 
 
 class _MuscleUpdate:
-    """After each PPO update, fit the muscle network on the tuples gathered during the rollout."""
+    """After each PPO update, fit the muscle network on the tuples gathered during the rollout, unless the
+    run keeps it frozen (a checkpointed choice: resuming with the other one would change the method)."""
 
-    def __init__(self, muscle_trainer: MuscleNetworkTrainer, generator: torch.Generator):
-        self.muscle_trainer, self.generator = muscle_trainer, generator
+    def __init__(self, muscle_trainer: MuscleNetworkTrainer, generator: torch.Generator, frozen: bool):
+        self.muscle_trainer, self.generator, self.frozen = muscle_trainer, generator, frozen
 
     def __call__(self, trainer: Trainer, log: dict) -> None:
-        log.update(self.muscle_trainer.train(self.generator))
+        # A frozen network's error on the same tuples is still logged: how well it serves this policy.
+        log.update(self.muscle_trainer.evaluate() if self.frozen else self.muscle_trainer.train(self.generator))
+
+    def state_dict(self) -> dict:
+        return {"frozen": self.frozen}
+
+    def load_state_dict(self, state: dict) -> None:
+        _check_same("muscle-network option", state, self.state_dict(), "pass --freeze-muscles as it was")
 
 
 def export_policy(checkpoint_path: str, policy_path: str) -> None:
@@ -145,6 +153,8 @@ def main(argv=None):
     parser.add_argument("--init-muscles-only", action="store_true",
                         help="with --init-from: take only its muscle network; the policy and value start afresh at "
                              "iteration 0 (e.g. for env options its residuals were not trained with)")
+    parser.add_argument("--freeze-muscles", action="store_true",
+                        help="keep the muscle network as it starts (no regression on rollout tuples)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--no-progress", action="store_true")
     parser.add_argument("--env", action="append", default=[], metavar="KEY=VALUE",
@@ -196,10 +206,13 @@ def main(argv=None):
                     "pass the same --learning-rate / --desired-kl")
         _check_same("rollout length", {"steps_per_env": resumed["config"]["steps_per_env"]},
                     {"steps_per_env": args.steps_per_env}, "pass the same --steps-per-env")
-    trainer = Trainer(env, config, seed=args.seed, callbacks=[_MuscleUpdate(muscle_trainer, generator), curriculum],
+    muscle_update = _MuscleUpdate(muscle_trainer, generator, args.freeze_muscles)
+    trainer = Trainer(env, config, seed=args.seed, callbacks=[muscle_update, curriculum],
                       extra_state={"muscle_trainer": muscle_trainer, "curriculum": curriculum,
-                                   "env_config": _EnvOptions(env_config)})
+                                   "env_config": _EnvOptions(env_config), "muscle_update": muscle_update})
     if resumed is not None:
+        # Checkpoints from before --freeze-muscles existed always trained the muscle network.
+        resumed["extra"].setdefault("muscle_update", {"frozen": False})
         trainer.load_state_dict(resumed, reset_env=True)
         print(f"resumed from {checkpoint} at iteration {trainer.iteration}", flush=True)
     elif init is not None:

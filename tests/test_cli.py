@@ -1,5 +1,6 @@
 """The gaitwarp command line: help, import of the shipped trial, the demo, clear errors."""
 
+import csv
 import json
 
 import numpy as np
@@ -132,6 +133,17 @@ def test_train_then_evaluate_from_the_command_line(tmp_path, capsys):
     cli.main(args[:-2] + ["--init-from", str(run / "policy.pt"), "--init-muscles-only", "--run", str(tmp_path / "run3")])
     first_row = (tmp_path / "run3" / "log.csv").read_text().splitlines()[1]
     assert first_row.split(",")[0] == "1"
+    # A frozen muscle network leaves training as it came, its error on the rollout tuples still logged.
+    frozen = tmp_path / "frozen"
+    cli.main(args[:-2] + ["--init-from", str(run / "policy.pt"), "--freeze-muscles", "--run", str(frozen)])
+    for name, value in load_checkpoint(str(frozen / "policy.pt"))["muscle_network"].items():
+        assert torch.equal(value, export["muscle_network"][name]), name
+    with open(frozen / "log.csv") as f:
+        assert float(next(csv.DictReader(f))["muscle_torque_rms_Nm"]) > 0.0
+    with pytest.raises(SystemExit, match="other muscle-network option.*--freeze-muscles"):
+        cli.main(args[:-2] + ["--run", str(frozen)])
+    changed = load_checkpoint(str(tmp_path / "run2" / "policy.pt"))["muscle_network"]
+    assert any(not torch.equal(v, export["muscle_network"][k]) for k, v in changed.items())
     capsys.readouterr()
     with pytest.raises(SystemExit):
         cli.main(args + ["--init-muscles-only", "--run", str(tmp_path / "run4")])

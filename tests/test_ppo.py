@@ -3,6 +3,7 @@
 import csv
 import dataclasses
 import math
+import pathlib
 import random
 
 import numpy as np
@@ -492,3 +493,40 @@ def test_policy_export_is_small_and_reloads_policy_value_and_muscles(tmp_path):
     torch.testing.assert_close(loaded.obs_normalizer.mean, ac.obs_normalizer.mean, rtol=0, atol=0)
     with pytest.raises(ValueError, match="676 observations .* has 675"):
         load_policy(payload, str(path), 675, num_actions, "cpu")
+
+
+def test_muscle_network_swap_keeps_the_policy_and_takes_the_donors_network(tmp_path):
+    """scripts/swap_muscle_network.py: the policy, value, options and iteration of one export, the muscle
+    network of another, bit for bit; a network of another shape is refused by name."""
+    import importlib.util
+
+    from gaitwarp.learn.muscle_net import MuscleCoordinationNetwork
+    from gaitwarp.learn.policy_io import save_policy
+
+    torch.manual_seed(0)
+    num_obs, num_actions = 20, 4
+    config = dataclasses.asdict(ActorCriticConfig(actor_hidden=(8,), critic_hidden=(8,)))
+    ac = ActorCritic(num_obs, num_actions, ActorCriticConfig(actor_hidden=(8,), critic_hidden=(8,)))
+    paths = {name: str(tmp_path / f"{name}.pt") for name in ("policy", "donor", "other", "out")}
+    save_policy(paths["policy"], ac, config, MuscleCoordinationNetwork(12, 6, hidden=(8,)), num_obs, num_actions,
+                iteration=332, env_config={"balance_feedback": 1.0})
+    save_policy(paths["donor"], ac, config, MuscleCoordinationNetwork(12, 6, hidden=(8,)), num_obs, num_actions,
+                iteration=388)
+    save_policy(paths["other"], ac, config, MuscleCoordinationNetwork(12, 6, hidden=(16,)), num_obs, num_actions)
+    spec = importlib.util.spec_from_file_location("swap", pathlib.Path(__file__).parents[1] / "scripts" /
+                                                  "swap_muscle_network.py")
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    script.main(["--policy", paths["policy"], "--muscles-from", paths["donor"], "--out", paths["out"]])
+    out, policy, donor = (load_checkpoint(paths[n]) for n in ("out", "policy", "donor"))
+    for k, v in donor["muscle_network"].items():
+        assert torch.equal(out["muscle_network"][k], v)
+    assert any(not torch.equal(policy["muscle_network"][k], v) for k, v in donor["muscle_network"].items())
+    for k, v in policy["policy"].items():
+        assert torch.equal(out["policy"][k], v)
+    assert out["iteration"] == 332 and out["env_config"] == {"balance_feedback": 1.0}
+    assert out["muscle_network_source"] == f"{paths['donor']} (iteration 388)"
+    with pytest.raises(SystemExit, match="does not fit"):
+        script.main(["--policy", paths["policy"], "--muscles-from", paths["other"], "--out", paths["out"]])
+    with pytest.raises(SystemExit, match="nope.pt.*not found"):
+        script.main(["--policy", paths["policy"], "--muscles-from", str(tmp_path / "nope.pt"), "--out", paths["out"]])

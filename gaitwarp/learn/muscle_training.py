@@ -131,6 +131,17 @@ class MuscleNetworkTrainer:
                 total, rms, steps = total + loss.detach(), rms + error.detach(), steps + 1
         return {"muscle_loss": float(total / steps), "muscle_torque_rms_Nm": float(rms / steps) * NETWORK_INPUT_SCALE}
 
+    @torch.no_grad()
+    def evaluate(self) -> dict[str, float]:
+        """:meth:`train`'s figures over the buffer without training: mean loss and torque-error RMS [N m]."""
+        if self.size == 0:
+            return {}
+        total, rms, steps = 0.0, 0.0, 0
+        for start in range(0, self.size, self.config.batch_size):
+            loss, error = self.loss(self.buffer[start:min(start + self.config.batch_size, self.size)])
+            total, rms, steps = total + loss, rms + error, steps + 1
+        return {"muscle_loss": float(total / steps), "muscle_torque_rms_Nm": float(rms / steps) * NETWORK_INPUT_SCALE}
+
     def warm_start(self, sample_rows: Callable[[], torch.Tensor], rounds: int, *, lr: float = 1e-3,
                    generator: torch.Generator | None = None, progress: bool = False) -> dict[str, float]:
         """Fits the network before any rollout: ``rounds`` times, refill the whole buffer from

@@ -7,7 +7,7 @@ actions change by about 1e-3 of their scale (``tests/test_ppo.py``)."""
 
 from __future__ import annotations
 
-from .checkpoint import save_checkpoint
+from .checkpoint import load_checkpoint, save_checkpoint
 from .muscle_net import MuscleCoordinationNetwork
 from .ppo import ActorCritic, ActorCriticConfig
 
@@ -60,3 +60,21 @@ def save_policy(path: str, actor_critic: ActorCritic, policy_config: dict, netwo
         "num_obs": num_obs, "num_actions": num_actions, "iteration": iteration,
         "curriculum_level": curriculum_level, "env_config": env_config or {},
     })
+
+
+def replace_muscle_network(policy_path: str, muscles_path: str, out_path: str) -> dict:
+    """Writes ``policy_path``'s export with the muscle network of ``muscles_path`` (another export of the
+    same model) to ``out_path``, atomically; the payload records where its muscle network came from
+    (``muscle_network_source``). Returns the payload written."""
+    payload, donor = load_checkpoint(policy_path), load_checkpoint(muscles_path)
+    for path, p in ((policy_path, payload), (muscles_path, donor)):
+        if p.get("format") != POLICY_FORMAT:
+            raise ValueError(f"{path}: not a {POLICY_FORMAT} export (format {p.get('format')!r})")
+    shapes = {k: tuple(v.shape) for k, v in payload["muscle_network"].items()}
+    donor_shapes = {k: tuple(v.shape) for k, v in donor["muscle_network"].items()}
+    if shapes != donor_shapes:
+        raise ValueError(f"{muscles_path}: its muscle network {donor_shapes} does not fit {policy_path}'s {shapes}")
+    payload["muscle_network"] = donor["muscle_network"]
+    payload["muscle_network_source"] = f"{muscles_path} (iteration {donor['iteration']})"
+    save_checkpoint(out_path, payload)
+    return payload
