@@ -13,7 +13,7 @@ and skeleton scales, like :func:`gaitwarp.gait.import_trial` does for C3D marker
   position relative to the pelvis, a toe-off a minimum of the big toe's.
 * A file that holds exactly one cycle whose last frame runs on into its first (``cyclic=True``, as the
   shipped walk) is repeated three times, each copy one stride further on, so that its cycles can be cut
-  from heel strike to heel strike; its cycle duration is then the file's duration.
+  from heel strike to heel strike; a cycle then lasts the file's frame count x frame time.
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ import time
 
 import numpy as np
 
-from ..sim.bvh import read_bvh
+from ..sim.bvh import BvhMotion, read_bvh
 from ..sim.reference_motion import ReferenceMotion, body_bvh_names, body_transforms, bone_direction_check, retarget_frames
 from ..sim.spec import MusculoskeletonSpec
 from .markers import _length_ratio, _scale_ranges
@@ -37,7 +37,7 @@ CYCLIC_COPIES = 3
 """Copies of a one-cycle file laid end to end: enough for two heel strikes of either foot wherever they fall."""
 
 
-def bvh_skeleton_scales(spec: MusculoskeletonSpec, bvh) -> tuple[dict[str, float], dict[str, float]]:
+def bvh_skeleton_scales(spec: MusculoskeletonSpec, bvh: BvhMotion) -> tuple[dict[str, float], dict[str, float]]:
     """Measured skeleton scales (all 9 names, ``global`` 1) and the BVH segment lengths [m] of a BVH rest
     pose: length ratio of each segment (:data:`SEGMENTS`) to the model's."""
     checks = {(c.body, c.parent): c for c in bone_direction_check(spec, bvh)}
