@@ -6,7 +6,8 @@
 PPO updates alternate with regression of the muscle network on the (J^T A, tau_des - J^T P) tuples of
 the same rollouts (Generative GaitNet); a fresh run first fits the muscle network to perturbed states of
 the reference cycle (``--muscle-warmup``, :meth:`GaitEnv.reference_tuples`). Anatomies start healthy and
-widen to the full condition range over ``--curriculum-iterations``. Every chunk ends with an atomic
+widen to the full condition range over ``--curriculum-iterations`` (with ``--curriculum-gate``, only while
+the rollouts fall less than that). Every chunk ends with an atomic
 checkpoint ``<run>/checkpoint.pt`` (everything needed to resume; a resumed run keeps its env and PPO
 options) and a small ``<run>/policy.pt`` (policy, value, normaliser, muscle network: what the demo and
 the data generation load, and what ``--init-from`` starts a new run from when the full checkpoint is not
@@ -42,19 +43,26 @@ from gaitwarp.sim.usd_asset import load_usd_asset  # noqa: E402
 
 
 class _Curriculum:
-    """Checkpointable curriculum state: the anatomy level grows linearly with the PPO iterations."""
+    """Checkpointable curriculum state: the anatomy level grows by 1 / ``iterations`` per PPO iteration; with a
+    ``gate`` > 0, only in iterations whose rollouts fell less than ``gate`` times per agent and second, so the
+    anatomies widen once the policy keeps the bodies it has up (a checkpointed choice, like the env options)."""
 
-    def __init__(self, env: GaitEnv, iterations: int):
-        self.env, self.iterations = env, iterations
+    def __init__(self, env: GaitEnv, iterations: int, gate: float):
+        self.env, self.iterations, self.gate = env, iterations, gate
 
     def __call__(self, trainer: Trainer, log: dict) -> None:
-        self.env.curriculum_level = min(1.0, trainer.iteration / max(1, self.iterations))
+        falls = log.get("episode/falls_per_agent_s")
+        if self.gate <= 0.0 or (falls is not None and falls < self.gate):
+            self.env.curriculum_level = min(1.0, self.env.curriculum_level + 1.0 / max(1, self.iterations))
         log["curriculum_level"] = self.env.curriculum_level
 
     def state_dict(self) -> dict:
-        return {"level": self.env.curriculum_level}
+        return {"level": self.env.curriculum_level, "gate": self.gate}
 
     def load_state_dict(self, state: dict) -> None:
+        # Checkpoints from before --curriculum-gate had no gate.
+        _check_same("curriculum gate", {"gate": state.get("gate", 0.0)}, {"gate": self.gate},
+                    "pass the same --curriculum-gate")
         self.env.curriculum_level = float(state["level"])
 
 
@@ -138,6 +146,9 @@ def main(argv=None):
     parser.add_argument("--run", default=os.path.join(REPO, "runs", "gait"), help="folder of checkpoints and logs")
     parser.add_argument("--steps-per-env", type=int, default=32, help="control steps per rollout and agent")
     parser.add_argument("--curriculum-iterations", type=int, default=2000, help="iterations from healthy to full range")
+    parser.add_argument("--curriculum-gate", type=float, default=0.0,
+                        help="widen the anatomies only in iterations with fewer falls per agent and second than "
+                             "this (0: every iteration)")
     parser.add_argument("--sampling", choices=[m.value for m in SamplingMode], default="uniform")
     parser.add_argument("--muscle-buffer", type=int, default=200_000, help="muscle-network tuples kept")
     parser.add_argument("--muscle-warmup", type=int, default=20,
@@ -192,7 +203,7 @@ def main(argv=None):
     muscle_trainer = MuscleNetworkTrainer(network, arm_layout.entry_muscle, arm_layout.entry_dof, spec.dof_count,
                                           MuscleTrainingConfig(capacity=args.muscle_buffer))
     env.muscle_tuple_sink = muscle_trainer.add
-    curriculum = _Curriculum(env, args.curriculum_iterations)
+    curriculum = _Curriculum(env, args.curriculum_iterations, args.curriculum_gate)
     generator = torch.Generator().manual_seed(args.seed)
     if fresh and init is None and args.muscle_warmup:
         log = muscle_trainer.warm_start(env.reference_tuples, args.muscle_warmup, generator=generator,
@@ -224,7 +235,7 @@ def main(argv=None):
             trainer.actor_critic.load_state_dict(load_policy(init, args.init_from, env.num_obs, env.num_actions,
                                                              torch_device).state_dict())
             trainer.iteration = int(init["iteration"])
-            curriculum(trainer, {})  # the anatomy level of that iteration
+            env.curriculum_level = float(init["curriculum_level"])  # the anatomy level it was trained to
             print(f"started from the weights of {args.init_from} (iteration {trainer.iteration})", flush=True)
     trainer.learn(10 ** 9, time_budget_s=60.0 * args.minutes, log_path=os.path.join(args.run, "log.csv"),
                   checkpoint_path=checkpoint, checkpoint_every=25, progress=not args.no_progress)

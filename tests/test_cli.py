@@ -208,3 +208,31 @@ def test_resume_reads_env_options_newer_than_the_checkpoint_as_defaults():
     options.load_state_dict(older)  # a checkpoint written before the option existed
     with pytest.raises(SystemExit, match="balance_feedback"):
         module._EnvOptions(GaitEnvConfig(balance_feedback=1.0)).load_state_dict(older)
+
+
+def test_gated_curriculum_widens_only_in_iterations_with_few_falls():
+    import importlib.util
+    import types
+
+    spec = importlib.util.spec_from_file_location("train_policy", cli.REPO / "scripts" / "train_policy.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    env = types.SimpleNamespace(curriculum_level=0.0)
+    gated, log = module._Curriculum(env, 4, gate=0.2), {}
+    for falls in (0.5, 0.1, 0.3, 0.1, 0.1, 0.1, 0.1, 0.1):
+        log = {"episode/falls_per_agent_s": falls}
+        gated(None, log)
+    # Six of the eight iterations fell less than 0.2 times per agent and second; four steps of 1/4 reach the top.
+    assert env.curriculum_level == 1.0 and log["curriculum_level"] == 1.0
+    env.curriculum_level = 0.0
+    gated(None, {"episode/falls_per_agent_s": 0.1})
+    gated(None, {})  # an iteration without finished episodes does not widen a gated curriculum
+    assert env.curriculum_level == pytest.approx(0.25)
+    ungated = module._Curriculum(env, 4, gate=0.0)
+    ungated(None, {"episode/falls_per_agent_s": 9.0})
+    assert env.curriculum_level == pytest.approx(0.5)
+    # The gate is part of the run: resuming with another one is an error naming it; older checkpoints had none.
+    ungated.load_state_dict({"level": 0.75})
+    assert env.curriculum_level == 0.75
+    with pytest.raises(SystemExit, match="curriculum gate"):
+        gated.load_state_dict({"level": 0.75})
