@@ -2,7 +2,7 @@
 
     gaitwarp import TRIAL.c3d --static STATIC.c3d --out out/trial     # real gait in: M, conditions, plots
     gaitwarp import WALK.bvh --out out/walk                           # a BVH walk (--cyclic: one cycle)
-    gaitwarp export-usd --c3d TRIAL.c3d --static STATIC.c3d --out walk.usda     # or --bvh WALK.bvh
+    gaitwarp export-usd TRIAL.c3d --static STATIC.c3d --out walk.usda           # or WALK.bvh
     gaitwarp export-usd --reference --stride 1.1 --cadence 0.9 --out ref.usda
     gaitwarp simulate --agents 8 --seconds 2 --out out/sim            # PD-held standing, or --policy
     gaitwarp demo --out out/demo                                      # the shipped trial, end to end
@@ -62,6 +62,10 @@ def _import(trial: str, static: str | None = None, cyclic: bool = False):
         raise SystemExit(f"gaitwarp: trial {trial!r}: expected a .c3d marker trial or a .bvh walk")
     if kind == ".c3d" and static is None:
         raise SystemExit(f"gaitwarp: trial {trial!r}: a C3D trial needs --static STATIC.c3d (the standing trial)")
+    if kind == ".c3d" and cyclic:
+        raise SystemExit(f"gaitwarp: trial {trial!r}: --cyclic is for a BVH walk of one cycle, not a C3D trial")
+    if kind == ".bvh" and static is not None:
+        raise SystemExit(f"gaitwarp: trial {trial!r}: --static is for C3D trials; a BVH walk has no static trial")
     for path, what in ((trial, "trial"), (static, "static trial")):
         if path is not None and not os.path.isfile(path):
             raise SystemExit(f"gaitwarp: {what} {path!r}: file not found")
@@ -126,26 +130,37 @@ def cmd_import(args) -> None:
 
 
 @subcommand("export-usd", "write an imported trial or the reference walk as animated USD (UsdSkel + muscles)")
-@_options(lambda p: (p.add_argument("--c3d", help="dynamic trial to export"), p.add_argument("--static"),
-                     p.add_argument("--bvh", help="BVH walk to export"),
+@_options(lambda p: (p.add_argument("trial", nargs="?", help="C3D trial (with --static) or BVH walk to export"),
+                     p.add_argument("--static", help="static (standing) calibration trial (C3D only)"),
                      p.add_argument("--cyclic", action="store_true", help="the BVH file holds exactly one gait cycle"),
                      p.add_argument("--reference", action="store_true", help="export the reference cycle instead"),
-                     p.add_argument("--stride", type=float, default=1.0), p.add_argument("--cadence", type=float, default=1.0),
-                     p.add_argument("--cycles", type=int, default=2), p.add_argument("--out", default="out/walk.usda")))
+                     p.add_argument("--stride", type=float, default=1.0, help="stride ratio of the reference"),
+                     p.add_argument("--cadence", type=float, default=1.0, help="cadence ratio of the reference"),
+                     p.add_argument("--cycles", type=int, default=None,
+                                    help="cycles of the reference or of a --cyclic BVH walk (default 2)"),
+                     p.add_argument("--out", default="out/walk.usda")))
 def cmd_export_usd(args) -> None:
     from .export import GaitRecording, write_gait_usd
 
+    if (args.trial is None) == (not args.reference):
+        raise SystemExit("gaitwarp export-usd: give a TRIAL (.c3d with --static, or .bvh) or --reference")
+    if args.cycles is not None and not (args.reference or args.cyclic):
+        raise SystemExit("gaitwarp export-usd: --cycles is for --reference or a --cyclic BVH walk; a trial is "
+                         "exported as recorded")
+    cycles = 2 if args.cycles is None else args.cycles
+    if cycles < 1:
+        raise SystemExit(f"gaitwarp export-usd: --cycles must be at least 1, got {cycles}")
     spec = _spec()
     if args.reference:
-        recording = _reference_recording(spec, args.stride, args.cadence, args.cycles)
-    elif args.c3d or args.bvh:
-        if args.c3d and args.bvh:
-            raise SystemExit("gaitwarp export-usd: give one of --c3d and --bvh")
-        gait = _import(args.c3d, args.static) if args.c3d else _import(args.bvh, cyclic=args.cyclic)
-        fps = 1.0 / float(np.median(np.diff(gait.frame_time)))
-        recording = GaitRecording.from_joint_q(spec, gait.joint_q, fps, name="trial")
+        recording = _reference_recording(spec, args.stride, args.cadence, cycles)
     else:
-        raise SystemExit("gaitwarp export-usd: give --c3d and --static, --bvh, or --reference")
+        gait = _import(args.trial, args.static, args.cyclic)
+        fps = 1.0 / float(np.median(np.diff(gait.frame_time)))
+        joint_q = gait.joint_q
+        if args.cyclic:
+            # The import repeats the cycle more often than asked: the walk as recorded over `cycles` cycles.
+            joint_q = joint_q[:int(round(cycles * gait.cycle_duration * fps))]
+        recording = GaitRecording.from_joint_q(spec, joint_q, fps, name="trial")
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     write_gait_usd(args.out, spec, [recording])
     print(f"wrote {args.out} ({recording.frame_count} frames at {recording.fps:g} fps)")
@@ -350,10 +365,10 @@ def cmd_demo(args) -> None:
     if simulated is not None:
         # The simulated walk covers the phases its agent walked before any fall: compared where it has samples.
         sim_curves = simulated["curves"]
-        covered = {j: np.isfinite(sim_curves[j]) for j in trial}
-        simulated["rms_vs_trial"] = {j: float(np.sqrt(np.mean((trial[j] - sim_curves[j])[covered[j]] ** 2)))
-                                     if covered[j].any() else None for j in trial}
-        simulated["cycle_covered"] = {j: float(covered[j].mean()) for j in trial}
+        covered = np.isfinite(sim_curves["knee"])  # every joint's curve has samples at the same phases
+        simulated["rms_vs_trial"] = {j: float(np.sqrt(np.mean((trial[j] - sim_curves[j])[covered] ** 2)))
+                                     if covered.any() else None for j in trial}
+        simulated["cycle_covered"] = float(covered.mean())
     report = {"stride": gait.stride, "cadence": gait.cadence, "skeleton_scales": gait.skeleton_scales,
               "joint_rms_difference_deg": {"trial_vs_reference": comparison, "trial_vs_simulated":
                                            None if simulated is None else simulated["rms_vs_trial"]},

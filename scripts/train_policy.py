@@ -51,8 +51,9 @@ class _Curriculum:
         self.env, self.iterations, self.gate = env, iterations, gate
 
     def __call__(self, trainer: Trainer, log: dict) -> None:
-        falls = log.get("episode/falls_per_agent_s")
-        if self.gate <= 0.0 or (falls is not None and falls < self.gate):
+        if self.gate > 0.0 and "episode/falls_per_agent_s" not in log:
+            raise KeyError("a gated curriculum needs the env's episode/falls_per_agent_s in the training log")
+        if self.gate == 0.0 or log["episode/falls_per_agent_s"] < self.gate:
             self.env.curriculum_level = min(1.0, self.env.curriculum_level + 1.0 / max(1, self.iterations))
         log["curriculum_level"] = self.env.curriculum_level
 
@@ -172,6 +173,8 @@ def main(argv=None):
                         help="GaitEnvConfig option, e.g. --env pd_stiffness_scale=2 (repeatable)")
     parser.add_argument("--export-only", action="store_true", help="only write <run>/policy.pt from its checkpoint")
     args = parser.parse_args(argv)
+    if args.curriculum_gate < 0.0:
+        parser.error(f"--curriculum-gate must be >= 0 (falls per agent and second; 0: ungated), got {args.curriculum_gate}")
     if args.init_muscles_only and not args.init_from:
         parser.error("--init-muscles-only needs --init-from")
     os.makedirs(args.run, exist_ok=True)

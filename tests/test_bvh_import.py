@@ -46,7 +46,9 @@ def test_cycle_timing_and_stride_from_the_file(imported, reference, spec):
     # One cycle is the file: 132 frames at 120 Hz, so the cadence ratio against the same file is 1.
     assert imported.cycle_duration == pytest.approx(FRAMES * FRAME_TIME, abs=1e-9)
     assert imported.cadence == pytest.approx(1.0, abs=1e-9)
-    assert np.diff(imported.heel_strike_time["left"]) == pytest.approx([FRAMES * FRAME_TIME] * 2, abs=1e-9)
+    strikes = imported.heel_strike_time["left"]
+    assert len(strikes) >= 3 and np.diff(strikes) == pytest.approx([FRAMES * FRAME_TIME] * (len(strikes) - 1), abs=1e-9)
+    assert imported.measured_cycle_count == 1  # one cycle in the file, however many copies M is cut from
     # Stride length: the hips' horizontal travel over the cycle, straight from the position channels [cm].
     walk = read_bvh(WALK)
     root = walk.frames[:, [0, 2]]
@@ -68,8 +70,8 @@ def test_segment_lengths_from_the_offsets(imported, spec):
     # The model was built for this walk: every long bone within 3 % of it, left and right alike.
     for name, scale in imported.skeleton_scales_measured.items():
         assert abs(scale - 1.0) < 0.03, name
-        assert imported.skeleton_scales_measured[name] == pytest.approx(
-            imported.skeleton_scales_measured[name.replace("L", "R") if name.endswith("L") else name], abs=1e-4)
+        if name.endswith("L"):
+            assert scale == pytest.approx(imported.skeleton_scales_measured[name[:-1] + "R"], abs=1e-4), name
     # The condition scales are the measured ones clipped to the ranges (the femur's upper bound is 1).
     ranges = {r.name: (r.lower, r.upper) for r in spec.condition_ranges if r.kind == "skeleton"}
     for name, scale in imported.skeleton_scales.items():
@@ -107,12 +109,17 @@ def test_knee_angles_are_the_files_own(imported, spec):
 
 
 def test_a_three_cycle_recording_imports_as_the_cyclic_file_does(tmp_path, spec, reference, imported):
-    recorded = import_bvh(_three_cycle_file(tmp_path), spec, reference=reference)
+    three = _three_cycle_file(tmp_path)
+    recorded = import_bvh(three, spec, reference=reference)
     assert recorded.measured_cycle_count == 2
     assert recorded.cadence == pytest.approx(imported.cadence, abs=1e-6)
     assert recorded.stride == pytest.approx(imported.stride, abs=1e-6)
-    np.testing.assert_allclose(recorded.heel_strike_time["left"], imported.heel_strike_time["left"], atol=1e-6)
+    left = recorded.heel_strike_time["left"]
+    np.testing.assert_allclose(left, imported.heel_strike_time["left"][:len(left)], atol=1e-6)
     np.testing.assert_allclose(recorded.M, imported.M, atol=1e-5)
+    # Three cycles are not one.
+    with pytest.raises(ValueError, match="holds more: heel strikes at"):
+        import_bvh(three, spec, reference=reference, cyclic=True)
 
 
 def test_bad_input(tmp_path, spec, reference):
@@ -122,6 +129,13 @@ def test_bad_input(tmp_path, spec, reference):
     renamed.write_text(WALK.read_text().replace("Character1_LeftLeg", "Knee_L"))
     with pytest.raises(ValueError, match="lacks the BVH joints.*Character1_LeftLeg"):
         import_bvh(renamed, spec, reference=reference, cyclic=True)
+    # Part of a cycle (its first 80 frames) does not run on into its start: a joint angle jumps 58 deg.
+    lines = WALK.read_text().splitlines()
+    motion = lines.index("MOTION")
+    part = tmp_path / "part.bvh"
+    part.write_text("\n".join(lines[:motion + 1] + ["Frames: 80"] + lines[motion + 2:motion + 3 + 80]) + "\n")
+    with pytest.raises(ValueError, match=r"does not run on into its first: a joint angle jumps \d+\.\d deg"):
+        import_bvh(part, spec, reference=reference, cyclic=True)
     with pytest.raises(FileNotFoundError, match="nope.bvh"):
         import_bvh(tmp_path / "nope.bvh", spec, reference=reference)
     with pytest.raises(ValueError, match="start_foot"):

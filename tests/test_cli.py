@@ -45,8 +45,8 @@ def test_demo_writes_plots_usd_and_report(tmp_path):
     assert 0.0 < simulated["walked_s"] <= cli.DEMO_WALK_SECONDS
     assert set(simulated["normative_band_fraction"]) == {"hip", "knee", "ankle"}
     # The simulated walk is compared with the trial over the part of the cycle it covered before any fall.
-    for joint, covered in simulated["cycle_covered_fraction"].items():
-        assert 0.0 < covered <= 1.0
+    assert 0.0 < simulated["cycle_covered_fraction"] <= 1.0
+    for joint in ("hip", "knee", "ankle"):
         assert 0.0 < rms["trial_vs_simulated"][joint] < 90.0
     assert (tmp_path / "joint_angles.png").exists()
 
@@ -78,13 +78,17 @@ def test_simulate_walks_a_policy_file_and_writes_usd_and_activations(tmp_path):
 def test_export_usd_of_the_reference_walk_and_of_a_trial(tmp_path):
     cli.main(["export-usd", "--reference", "--stride", "1.1", "--cadence", "0.9", "--cycles", "1",
               "--out", str(tmp_path / "ref.usda")])
-    cli.main(["export-usd", "--c3d", str(cli.SHIPPED_TRIAL), "--static", str(cli.SHIPPED_STATIC),
+    cli.main(["export-usd", str(cli.SHIPPED_TRIAL), "--static", str(cli.SHIPPED_STATIC),
               "--out", str(tmp_path / "trial.usdc")])
     for name in ("ref.usda", "trial.usdc"):
         stage = Usd.Stage.Open(str(tmp_path / name))
         assert any(p.IsA(UsdSkel.Animation) for p in stage.Traverse()), name
-    with pytest.raises(SystemExit, match="give --c3d and --static, --bvh, or --reference"):
-        cli.main(["export-usd", "--out", str(tmp_path / "x.usda")])
+    for wrong in ([], [str(cli.SHIPPED_TRIAL), "--static", str(cli.SHIPPED_STATIC), "--reference"]):
+        with pytest.raises(SystemExit, match=r"give a TRIAL \(.c3d with --static, or .bvh\) or --reference"):
+            cli.main(["export-usd", *wrong, "--out", str(tmp_path / "x.usda")])
+    with pytest.raises(SystemExit, match="--cycles is for --reference or a --cyclic BVH walk"):
+        cli.main(["export-usd", str(cli.SHIPPED_TRIAL), "--static", str(cli.SHIPPED_STATIC), "--cycles", "3",
+                  "--out", str(tmp_path / "x.usda")])
 
 
 def test_import_and_export_of_a_bvh_walk(tmp_path, capsys):
@@ -94,10 +98,10 @@ def test_import_and_export_of_a_bvh_walk(tmp_path, capsys):
     summary = json.loads((tmp_path / "gait.json").read_text())
     # The shipped walk is the reference cycle itself: cadence 1, stride 1 at its own leg length (within 1 %).
     assert summary["cadence"] == pytest.approx(1.0, abs=1e-6) and summary["stride"] == pytest.approx(1.0, abs=0.01)
-    assert "marker_rms_mm" not in summary and len(summary["heel_strike_s"]["left"]) == 3
+    assert "marker_rms_mm" not in summary and len(summary["heel_strike_s"]["left"]) == 4  # one per copy: 2 cycles + 2
     assert np.load(tmp_path / "gait_M.npy").shape == (60, 101)
     assert (tmp_path / "joint_angles.png").stat().st_size > 10_000
-    cli.main(["export-usd", "--bvh", walk, "--cyclic", "--out", str(tmp_path / "walk.usda")])
+    cli.main(["export-usd", walk, "--cyclic", "--cycles", "3", "--out", str(tmp_path / "walk.usda")])
     stage = Usd.Stage.Open(str(tmp_path / "walk.usda"))
     # Three copies of the 132-frame cycle at the file's 120 Hz.
     assert stage.GetEndTimeCode() - stage.GetStartTimeCode() == 3 * 132 - 1
@@ -106,6 +110,11 @@ def test_import_and_export_of_a_bvh_walk(tmp_path, capsys):
         cli.main(["import", walk, "--out", str(tmp_path)])
     with pytest.raises(SystemExit, match="needs --static"):
         cli.main(["import", str(cli.SHIPPED_TRIAL), "--out", str(tmp_path)])
+    with pytest.raises(SystemExit, match="--static is for C3D trials"):
+        cli.main(["import", walk, "--static", str(cli.SHIPPED_STATIC), "--out", str(tmp_path)])
+    with pytest.raises(SystemExit, match="--cyclic is for a BVH walk"):
+        cli.main(["import", str(cli.SHIPPED_TRIAL), "--static", str(cli.SHIPPED_STATIC), "--cyclic", "--out",
+                  str(tmp_path)])
     with pytest.raises(SystemExit, match=r"expected a \.c3d marker trial or a \.bvh walk"):
         cli.main(["import", str(tmp_path / "gait.json"), "--out", str(tmp_path)])
 
@@ -121,7 +130,7 @@ def test_train_then_evaluate_from_the_command_line(tmp_path, capsys):
     assert (run / "log.csv").read_text().count("\n") > first
     with pytest.raises(SystemExit, match="other env options.*pd_stiffness_scale"):
         cli.main(args[:-1] + ["pd_stiffness_scale=3", "--run", str(run)])
-    from gaitwarp.learn.checkpoint import load_checkpoint
+    from gaitwarp.learn.checkpoint import load_checkpoint, save_checkpoint
 
     export = load_checkpoint(str(run / "policy.pt"))
     assert export["env_config"]["pd_stiffness_scale"] == 2.0 and export["iteration"] >= 2
@@ -129,6 +138,11 @@ def test_train_then_evaluate_from_the_command_line(tmp_path, capsys):
     cli.main(args[:-2] + ["--init-from", str(run / "policy.pt"), "--run", str(tmp_path / "run2")])
     second = load_checkpoint(str(tmp_path / "run2" / "policy.pt"))
     assert second["iteration"] > export["iteration"] and second["env_config"]["pd_stiffness_scale"] == 2.0
+    # ... and the anatomy level stored in the export, whatever its iteration count says.
+    save_checkpoint(str(tmp_path / "wide.pt"), {**export, "curriculum_level": 0.5})
+    cli.main(args[:-2] + ["--init-from", str(tmp_path / "wide.pt"), "--run", str(tmp_path / "wide")])
+    with open(tmp_path / "wide" / "log.csv") as f:
+        assert float(next(csv.DictReader(f))["curriculum_level"]) == pytest.approx(0.5 + 1 / 2000)
     # Only the muscle network: the iterations count from 1 again.
     cli.main(args[:-2] + ["--init-from", str(run / "policy.pt"), "--init-muscles-only", "--run", str(tmp_path / "run3")])
     first_row = (tmp_path / "run3" / "log.csv").read_text().splitlines()[1]
@@ -226,8 +240,9 @@ def test_gated_curriculum_widens_only_in_iterations_with_few_falls():
     assert env.curriculum_level == 1.0 and log["curriculum_level"] == 1.0
     env.curriculum_level = 0.0
     gated(None, {"episode/falls_per_agent_s": 0.1})
-    gated(None, {})  # an iteration without finished episodes does not widen a gated curriculum
     assert env.curriculum_level == pytest.approx(0.25)
+    with pytest.raises(KeyError, match="falls_per_agent_s"):
+        gated(None, {})  # an env that does not report falls cannot gate
     ungated = module._Curriculum(env, 4, gate=0.0)
     ungated(None, {"episode/falls_per_agent_s": 9.0})
     assert env.curriculum_level == pytest.approx(0.5)

@@ -526,6 +526,9 @@ def test_muscle_network_swap_keeps_the_policy_and_takes_the_donors_network(tmp_p
         assert torch.equal(out["policy"][k], v)
     assert out["iteration"] == 332 and out["env_config"] == {"balance_feedback": 1.0}
     assert out["muscle_network_source"] == f"{paths['donor']} (iteration 388)"
+    # Taken again from the swapped export, the network keeps its first origin.
+    script.main(["--policy", paths["policy"], "--muscles-from", paths["out"], "--out", str(tmp_path / "again.pt")])
+    assert load_checkpoint(str(tmp_path / "again.pt"))["muscle_network_source"] == f"{paths['donor']} (iteration 388)"
     with pytest.raises(SystemExit, match="does not fit"):
         script.main(["--policy", paths["policy"], "--muscles-from", paths["other"], "--out", paths["out"]])
     with pytest.raises(SystemExit, match="nope.pt.*not found"):

@@ -12,8 +12,10 @@ and skeleton scales, like :func:`gaitwarp.gait.import_trial` does for C3D marker
 * Gait events (Zeni et al. 2008, as for markers): a heel strike is a maximum of the ankle joint's forward
   position relative to the pelvis, a toe-off a minimum of the big toe's.
 * A file that holds exactly one cycle whose last frame runs on into its first (``cyclic=True``, as the
-  shipped walk) is repeated three times, each copy one stride further on, so that its cycles can be cut
-  from heel strike to heel strike; a cycle then lasts the file's frame count x frame time.
+  shipped walk; at most one heel strike per foot and :data:`CYCLIC_SEAM_DEG` at the seam) is repeated
+  ``cycle_count + 2`` times, each copy one stride further on, so that its cycles can be cut from heel
+  strike to heel strike; a cycle then lasts the file's frame count x frame time, and the joint coordinates,
+  frame times and events of the result are those of the repeated walk.
 """
 
 from __future__ import annotations
@@ -24,7 +26,8 @@ import time
 import numpy as np
 
 from ..sim.bvh import BvhMotion, read_bvh
-from ..sim.reference_motion import ReferenceMotion, body_bvh_names, body_transforms, bone_direction_check, retarget_frames
+from ..sim.reference_motion import (ROOT_COORDS, ReferenceMotion, body_bvh_names, body_transforms, bone_direction_check,
+                                   retarget_frames)
 from ..sim.spec import MusculoskeletonSpec
 from .markers import _length_ratio, _scale_ranges
 from .representation import SIDES, GaitEvents, ImportedGait, _peaks, check_cut_options, represent_gait
@@ -33,8 +36,12 @@ SEGMENTS = {"FemurL": "TibiaL", "FemurR": "TibiaR", "TibiaL": "TalusL", "TibiaR"
             "ArmL": "ForeArmL", "ArmR": "ForeArmR", "ForeArmL": "HandL", "ForeArmR": "HandR"}
 """Skeleton scale name -> the body whose joint ends that segment (the segment starts at the named body's joint)."""
 
-CYCLIC_COPIES = 3
-"""Copies of a one-cycle file laid end to end: enough for two heel strikes of either foot wherever they fall."""
+CYCLIC_SEAM_DEG = 30.0
+"""Largest jump of a joint angle [deg] from the last frame of a cyclic file (extrapolated one frame) to its
+first: the shipped walk jumps 14.6 deg at an ankle (the reference cycle blends it out; the import keeps it)."""
+
+MIN_FRAMES = 4
+"""Fewest frames of a walk: the retargeting extrapolates one frame past the last from the last two."""
 
 
 def bvh_skeleton_scales(spec: MusculoskeletonSpec, bvh: BvhMotion) -> tuple[dict[str, float], dict[str, float]]:
@@ -54,7 +61,15 @@ def bvh_skeleton_scales(spec: MusculoskeletonSpec, bvh: BvhMotion) -> tuple[dict
 def detect_bvh_gait_events(spec: MusculoskeletonSpec, joint_q: np.ndarray, frame_rate: float, *,
                            min_interval: float = 0.5, min_prominence: float = 0.1) -> GaitEvents:
     """Heel strikes and toe-offs [s] of joint coordinates walking along +z, [F, C] (Zeni et al. 2008 on the
-    ankle joint and big-toe body origins relative to the pelvis)."""
+    ankle joint and big-toe body origins relative to the pelvis).
+
+    Args:
+        spec: The skeleton.
+        joint_q: Joint coordinates per frame, [F, C].
+        frame_rate: Frames per second [Hz].
+        min_interval: Least time between two events of one kind and foot [s].
+        min_prominence: Least rise of a peak above its surroundings [m].
+    """
     _, origin = body_transforms(spec, joint_q)
     pelvis = origin[:, 0, 2]
     strikes, offs = {}, {}
@@ -86,8 +101,8 @@ def import_bvh(path: str | os.PathLike, spec: MusculoskeletonSpec, *, reference:
     seconds = {}
     t0 = time.perf_counter()
     bvh = read_bvh(path, scale=bvh_scale)
-    if bvh.frame_count < 4:
-        raise ValueError(f"{bvh.path}: a walk needs at least 4 frames, got {bvh.frame_count}")
+    if bvh.frame_count < MIN_FRAMES:
+        raise ValueError(f"{bvh.path}: a walk needs at least {MIN_FRAMES} frames, got {bvh.frame_count}")
     seconds["read"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     joint_q, info = retarget_frames(spec, bvh, body_bvh_names(spec))  # first: it names missing BVH joints
@@ -97,10 +112,11 @@ def import_bvh(path: str | os.PathLike, spec: MusculoskeletonSpec, *, reference:
     # The retargeted root height is the model's; on the measured skeleton it is L times that.
     joint_q[:, 1] *= _length_ratio(scales_measured)
     if cyclic:
+        seam = _check_one_cycle(spec, bvh, joint_q)
         # Frame F, one stride on from frame 0, is where the next copy starts.
         step = info["next_root"][[0, 2]] - joint_q[0, [0, 2]]
         copies = []
-        for k in range(CYCLIC_COPIES):
+        for k in range(cycle_count + 2):
             c = joint_q.copy()
             c[:, [0, 2]] += k * step
             copies.append(c)
@@ -122,8 +138,28 @@ def import_bvh(path: str | os.PathLike, spec: MusculoskeletonSpec, *, reference:
     notes = [f"skeleton scale {k} {v:.3f} clipped to {scales[k]:.3f} (condition range)"
              for k, v in scales_measured.items() if scales[k] != v] + cut.pop("notes")
     if cyclic:
-        notes.append(f"one cycle of {bvh.frame_count} frames repeated {CYCLIC_COPIES} times (cyclic file)")
+        cut["measured_cycle_count"] = 1
+        notes.append(f"one cycle of {bvh.frame_count} frames repeated {cycle_count + 2} times (cyclic file; joint "
+                     f"angles jump up to {seam:.1f} deg at the seams; times are on the repeated walk)")
     return ImportedGait(**cut, skeleton_scales=scales, skeleton_scales_measured=scales_measured,
                         segment_length=lengths, joint_q=joint_q, frame_time=frame_time,
                         heel_strike_time=events.heel_strike, toe_off_time=events.toe_off, marker_rms_mm={},
                         calibration=None, ik=None, notes=notes, seconds=seconds, source=bvh.path)
+
+
+def _check_one_cycle(spec: MusculoskeletonSpec, bvh: BvhMotion, joint_q: np.ndarray) -> float:
+    """Raises ``ValueError`` unless retargeted frames [F, C] hold one cycle: at most one heel strike per foot,
+    and the last frame, extrapolated one frame, within :data:`CYCLIC_SEAM_DEG` of the first in every joint
+    angle. Returns that largest jump [deg]."""
+    strikes = detect_bvh_gait_events(spec, joint_q, bvh.frame_rate).heel_strike
+    many = {side: np.round(t, 3).tolist() for side, t in strikes.items() if len(t) > 1}
+    if many:
+        raise ValueError(f"{bvh.path}: given as one cycle (cyclic), but it holds more: heel strikes at {many} s; "
+                         "import it without cyclic")
+    angles = slice(ROOT_COORDS, None)
+    seam = float(np.degrees(np.abs(joint_q[0, angles] - (2.0 * joint_q[-1, angles] - joint_q[-2, angles])).max()))
+    if seam > CYCLIC_SEAM_DEG:
+        raise ValueError(f"{bvh.path}: given as one cycle (cyclic), but its last frame does not run on into its "
+                         f"first: a joint angle jumps {seam:.1f} deg (at most {CYCLIC_SEAM_DEG:g}); import it "
+                         "without cyclic")
+    return seam

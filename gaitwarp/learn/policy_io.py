@@ -75,6 +75,8 @@ def replace_muscle_network(policy_path: str, muscles_path: str, out_path: str) -
     if shapes != donor_shapes:
         raise ValueError(f"{muscles_path}: its muscle network {donor_shapes} does not fit {policy_path}'s {shapes}")
     payload["muscle_network"] = donor["muscle_network"]
-    payload["muscle_network_source"] = f"{muscles_path} (iteration {donor['iteration']})"
+    # A donor that was itself given another export's network passes that origin on.
+    payload["muscle_network_source"] = donor.get("muscle_network_source",
+                                                 f"{muscles_path} (iteration {donor['iteration']})")
     save_checkpoint(out_path, payload)
     return payload
