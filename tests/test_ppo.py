@@ -3,6 +3,7 @@
 import csv
 import dataclasses
 import math
+import os
 import pathlib
 import random
 
@@ -383,6 +384,10 @@ def test_corrupt_or_missing_checkpoint_names_the_file(tmp_path):
 def test_atomic_writer_leaves_no_temp_file(tmp_path):
     path = save_checkpoint(tmp_path / "sub" / "c.pt", {"a": torch.ones(3), "n": 5})
     assert sorted(p.name for p in path.parent.iterdir()) == ["c.pt"]
+    # Readable as a file written by open() would be (the temporary file starts 0600).
+    umask = os.umask(0)
+    os.umask(umask)
+    assert path.stat().st_mode & 0o777 == 0o666 & ~umask
     assert load_checkpoint(path)["n"] == 5
     # A payload that cannot be pickled: the error propagates, the old file survives, no temp file is left
     with pytest.raises(Exception):

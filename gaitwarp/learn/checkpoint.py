@@ -46,6 +46,10 @@ def save_checkpoint(path: str | os.PathLike, payload: dict[str, Any]) -> pathlib
     fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as f:
+            # mkstemp creates the file 0600; the checkpoint gets the mode a plain open() would give it.
+            umask = os.umask(0)
+            os.umask(umask)
+            os.chmod(tmp_name, 0o666 & ~umask)
             torch.save(payload, f)
             f.flush()
             os.fsync(f.fileno())
