@@ -282,19 +282,24 @@ def _simulated_curves(spec, reference, joint_q: np.ndarray, phases: np.ndarray, 
 
 
 def _plot_activations(spec, activations: np.ndarray, phases: np.ndarray, path: str) -> None:
-    """PNG: mean activation of each muscle over the gait cycle (muscles x 50 phase bins), agent 0."""
+    """PNG: mean activation of each muscle over the gait cycle (muscles x phase bins), agent 0. Bins of 2 %
+    of the cycle, wider for short walks so that each bin holds about two samples; grey where none does."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    bins = np.clip((phases * 50).astype(int), 0, 49)
-    image = np.full((activations.shape[1], 50), np.nan)
-    for b in range(50):
+    count = int(np.clip(len(phases) // 2, 10, 50))
+    bins = np.clip((phases * count).astype(int), 0, count - 1)
+    image = np.full((activations.shape[1], count), np.nan)
+    for b in range(count):
         if np.any(bins == b):
             image[:, b] = activations[bins == b].mean(0)
     fig, ax = plt.subplots(figsize=(8, 10))
-    shown = ax.imshow(image, aspect="auto", cmap="magma", vmin=0.0, vmax=1.0, extent=(0, 100, len(image), 0))
+    cmap = plt.get_cmap("magma").copy()
+    cmap.set_bad("0.8")
+    shown = ax.imshow(image, aspect="auto", cmap=cmap, vmin=0.0, vmax=1.0, extent=(0, 100, len(image), 0),
+                      interpolation="nearest")
     ax.set_xlabel("reference cycle phase [%]")
     ax.set_ylabel("muscle")
     step = max(1, len(image) // 38)
@@ -325,7 +330,8 @@ def _demo_walk(spec, gait, side: str, device) -> dict:
     walk = _walk(spec, layout, str(SHIPPED_POLICY), conditions, DEMO_WALK_SECONDS, device, seed=0)
     curves = _simulated_curves(spec, walk["reference"], np.array(walk["joint_q"]), np.array(walk["phases"]), side)
     return {"recording": walk["recorder"].recording(fps=30.0, name="simulated"), "curves": curves,
-            "walked_s": walk["walked_s"], "fell_after_s": walk["fell_after_s"]}
+            "walked_s": walk["walked_s"], "fell_after_s": walk["fell_after_s"],
+            "activations": np.array(walk["activations"]), "phases": np.array(walk["phases"])}
 
 
 @subcommand("demo", "the shipped real trial: import, simulate it with the shipped policy, compare, plots and USD")
@@ -355,6 +361,8 @@ def cmd_demo(args) -> None:
         curves[label] = simulated["curves"]
     os.makedirs(args.out, exist_ok=True)
     plot_sagittal(curves, os.path.join(args.out, "joint_angles.png"), title="gaitwarp demo")
+    if simulated is not None and len(simulated["phases"]):
+        _plot_activations(spec, simulated["activations"], simulated["phases"], os.path.join(args.out, "activations.png"))
     fps = 1.0 / float(np.median(np.diff(gait.frame_time)))
     recordings = [GaitRecording.from_joint_q(spec, gait.joint_q, fps, name="trial"),
                   _reference_recording(spec, gait.stride, gait.cadence, 2)]
@@ -383,7 +391,8 @@ def cmd_demo(args) -> None:
     with open(os.path.join(args.out, "demo.json"), "w") as f:
         json.dump(report, f, indent=2)
     print(json.dumps(report, indent=1))
-    print(f"wrote {args.out}/joint_angles.png, walks.usda, demo.json in {report['seconds']:.1f} s")
+    plots = "joint_angles.png, activations.png" if simulated is not None and len(simulated["phases"]) else "joint_angles.png"
+    print(f"wrote {args.out}/{plots}, walks.usda, demo.json in {report['seconds']:.1f} s")
 
 
 def _script(name: str):

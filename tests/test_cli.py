@@ -49,6 +49,7 @@ def test_demo_writes_plots_usd_and_report(tmp_path):
     for joint in ("hip", "knee", "ankle"):
         assert 0.0 < rms["trial_vs_simulated"][joint] < 90.0
     assert (tmp_path / "joint_angles.png").exists()
+    assert (tmp_path / "activations.png").stat().st_size > 10_000  # the simulated walk's muscles over the cycle
 
 
 def test_missing_trial_is_a_clear_error(tmp_path):
