@@ -361,7 +361,9 @@ def cmd_demo(args) -> None:
         curves[label] = simulated["curves"]
     os.makedirs(args.out, exist_ok=True)
     plot_sagittal(curves, os.path.join(args.out, "joint_angles.png"), title="gaitwarp demo")
+    plots = ["joint_angles.png"]
     if simulated is not None and len(simulated["phases"]):
+        plots.append("activations.png")
         _plot_activations(spec, simulated["activations"], simulated["phases"], os.path.join(args.out, "activations.png"))
     fps = 1.0 / float(np.median(np.diff(gait.frame_time)))
     recordings = [GaitRecording.from_joint_q(spec, gait.joint_q, fps, name="trial"),
@@ -391,8 +393,7 @@ def cmd_demo(args) -> None:
     with open(os.path.join(args.out, "demo.json"), "w") as f:
         json.dump(report, f, indent=2)
     print(json.dumps(report, indent=1))
-    plots = "joint_angles.png, activations.png" if simulated is not None and len(simulated["phases"]) else "joint_angles.png"
-    print(f"wrote {args.out}/{plots}, walks.usda, demo.json in {report['seconds']:.1f} s")
+    print(f"wrote {args.out}/{', '.join(plots)}, walks.usda, demo.json in {report['seconds']:.1f} s")
 
 
 def _script(name: str):

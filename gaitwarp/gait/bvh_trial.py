@@ -114,37 +114,32 @@ def import_bvh(path: str | os.PathLike, spec: MusculoskeletonSpec, *, reference:
     if cyclic:
         seam = _check_one_cycle(spec, bvh, joint_q)
         # Frame F, one stride on from frame 0, is where the next copy starts.
-        step = info["next_root"][[0, 2]] - joint_q[0, [0, 2]]
-        copies = []
-        for k in range(cycle_count + 2):
-            c = joint_q.copy()
-            c[:, [0, 2]] += k * step
-            copies.append(c)
-        joint_q = np.concatenate(copies, 0)
+        step = np.zeros(joint_q.shape[1])
+        step[[0, 2]] = info["next_root"][[0, 2]] - joint_q[0, [0, 2]]
+        joint_q = np.concatenate([joint_q + k * step for k in range(cycle_count + 2)], 0)
     frame_time = np.arange(joint_q.shape[0]) * bvh.frame_time
     seconds["retarget"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
     events = detect_bvh_gait_events(spec, joint_q, bvh.frame_rate)
+    clipped = {k: (v, scales[k]) for k, v in scales_measured.items() if scales[k] != v}
     try:
         cut = represent_gait(spec, joint_q, frame_time, events, _length_ratio(scales_measured), _length_ratio(scales),
-                             reference, start_foot=start_foot, cycle_count=cycle_count,
+                             clipped, reference, start_foot=start_foot, cycle_count=cycle_count,
                              samples_per_cycle=samples_per_cycle, source=bvh.path)
     except ValueError as e:
         if cyclic:
             raise
         raise ValueError(f"{e}; a file that holds one cycle imports with cyclic=True (gaitwarp import --cyclic)") from None
     seconds["represent"] = time.perf_counter() - t0
-    notes = [f"skeleton scale {k} {v:.3f} clipped to {scales[k]:.3f} (condition range)"
-             for k, v in scales_measured.items() if scales[k] != v] + cut.pop("notes")
     if cyclic:
         cut["measured_cycle_count"] = 1
-        notes.append(f"one cycle of {bvh.frame_count} frames repeated {cycle_count + 2} times (cyclic file; joint "
-                     f"angles jump up to {seam:.1f} deg at the seams; times are on the repeated walk)")
+        cut["notes"].append(f"one cycle of {bvh.frame_count} frames repeated {cycle_count + 2} times (cyclic file; "
+                            f"joint angles jump up to {seam:.1f} deg at the seams; times are on the repeated walk)")
     return ImportedGait(**cut, skeleton_scales=scales, skeleton_scales_measured=scales_measured,
                         segment_length=lengths, joint_q=joint_q, frame_time=frame_time,
                         heel_strike_time=events.heel_strike, toe_off_time=events.toe_off, marker_rms_mm={},
-                        calibration=None, ik=None, notes=notes, seconds=seconds, source=bvh.path)
+                        calibration=None, ik=None, seconds=seconds, source=bvh.path)
 
 
 def _check_one_cycle(spec: MusculoskeletonSpec, bvh: BvhMotion, joint_q: np.ndarray) -> float:

@@ -318,8 +318,9 @@ def check_cut_options(start_foot: str, cycle_count: int, samples_per_cycle: int)
 
 
 def represent_gait(spec: MusculoskeletonSpec, joint_q: np.ndarray, frame_time: np.ndarray, events: GaitEvents,
-                   length_ratio: float, length_ratio_clipped: float, reference: ReferenceMotion | None, *,
-                   start_foot: str, cycle_count: int, samples_per_cycle: int, source: str) -> dict:
+                   length_ratio: float, length_ratio_clipped: float, clipped_scales: dict[str, tuple[float, float]],
+                   reference: ReferenceMotion | None, *, start_foot: str, cycle_count: int, samples_per_cycle: int,
+                   source: str) -> dict:
     """Cuts the cycles of a walk on the measured skeleton and derives M and the gait ratios (module docstring).
 
     Args:
@@ -329,14 +330,15 @@ def represent_gait(spec: MusculoskeletonSpec, joint_q: np.ndarray, frame_time: n
         events: Its gait events.
         length_ratio: L of the measured skeleton.
         length_ratio_clipped: L of the clipped (condition) skeleton.
+        clipped_scales: The skeleton scales the ranges clipped: name -> (value needed, clipped value).
         reference: The reference cycle the ratios refer to; ``ReferenceMotion.from_bvh(spec)`` if None.
         start_foot, cycle_count, samples_per_cycle: As :func:`import_trial` takes them.
         source: The trial's name in messages.
 
     Returns:
         The :class:`ImportedGait` fields ``M``, ``stride``, ``cadence``, ``stride_length``, ``cycle_duration``,
-        ``root_scale``, ``start_foot``, ``cycle_time``, ``measured_cycle_count`` and ``notes`` (repeated
-        cycles, ratios outside the condition ranges).
+        ``root_scale``, ``start_foot``, ``cycle_time``, ``measured_cycle_count`` and ``notes`` (clipped scales,
+        repeated cycles, ratios outside the condition ranges).
     """
     if start_foot == "auto":
         start_foot = max(("left", "right"), key=lambda s: (len(events.heel_strike[s]), s == "left"))
@@ -358,7 +360,8 @@ def represent_gait(spec: MusculoskeletonSpec, joint_q: np.ndarray, frame_time: n
     stride = stride_length / (reference.stride_length * length_ratio)
     cadence = reference.cycle_duration_ref / cycle_duration
     samples[:, 0:3] *= root_scale
-    notes = []
+    notes = [f"skeleton scale {name} {value:.3f} clipped to {clipped:.3f} (condition range)"
+             for name, (value, clipped) in clipped_scales.items()]
     if measured < cycle_count:
         notes.append(f"the trial holds {measured} full {start_foot} cycle(s); M repeats it to fill {cycle_count}")
         warnings.warn(f"{source}: {measured} full {start_foot} gait cycle(s) measured; M repeats it to fill "
@@ -402,14 +405,12 @@ def import_trial(dynamic_c3d: str | os.PathLike | MarkerTrial, static_c3d: str |
     t0 = time.perf_counter()
     events = detect_gait_events(dynamic)
     cut = represent_gait(spec, ik.joint_q, dynamic.frame_time, events, calibration.length_ratio,
-                         calibration.length_ratio_clipped, reference, start_foot=start_foot, cycle_count=cycle_count,
-                         samples_per_cycle=samples_per_cycle, source=dynamic.path or "trial")
+                         calibration.length_ratio_clipped, calibration.clipped, reference, start_foot=start_foot,
+                         cycle_count=cycle_count, samples_per_cycle=samples_per_cycle, source=dynamic.path or "trial")
     seconds["represent"] = time.perf_counter() - t0
-    notes = [f"skeleton scale {name} {value:.3f} clipped to {clipped:.3f} (condition range)"
-             for name, (value, clipped) in calibration.clipped.items()] + cut.pop("notes")
     return ImportedGait(**cut, skeleton_scales=dict(calibration.scales),
                         skeleton_scales_measured=dict(calibration.scales_measured),
                         segment_length=dict(calibration.segment_length), joint_q=ik.joint_q,
                         frame_time=dynamic.frame_time, heel_strike_time=events.heel_strike,
                         toe_off_time=events.toe_off, marker_rms_mm=dict(ik.marker_rms_mm), calibration=calibration,
-                        ik=ik, notes=notes, seconds=seconds, source=dynamic.path or "")
+                        ik=ik, seconds=seconds, source=dynamic.path or "")

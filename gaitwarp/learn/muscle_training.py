@@ -129,7 +129,7 @@ class MuscleNetworkTrainer:
                 loss.backward()
                 self.optimizer.step()
                 total, rms, steps = total + loss.detach(), rms + error.detach(), steps + 1
-        return {"muscle_loss": float(total / steps), "muscle_torque_rms_Nm": float(rms / steps) * NETWORK_INPUT_SCALE}
+        return _figures(total, rms, steps)
 
     @torch.no_grad()
     def evaluate(self) -> dict[str, float]:
@@ -140,7 +140,7 @@ class MuscleNetworkTrainer:
         for start in range(0, self.size, self.config.batch_size):
             loss, error = self.loss(self.buffer[start:min(start + self.config.batch_size, self.size)])
             total, rms, steps = total + loss, rms + error, steps + 1
-        return {"muscle_loss": float(total / steps), "muscle_torque_rms_Nm": float(rms / steps) * NETWORK_INPUT_SCALE}
+        return _figures(total, rms, steps)
 
     def warm_start(self, sample_rows: Callable[[], torch.Tensor], rounds: int, *, lr: float = 1e-3,
                    generator: torch.Generator | None = None, progress: bool = False) -> dict[str, float]:
@@ -172,3 +172,9 @@ class MuscleNetworkTrainer:
     def load_state_dict(self, state: dict) -> None:
         self.network.load_state_dict(state["network"])
         self.optimizer.load_state_dict(state["optimizer"])
+
+
+def _figures(total, rms, steps: int) -> dict[str, float]:
+    """The log of :meth:`MuscleNetworkTrainer.train` / ``evaluate`` from sums over ``steps`` batches: mean loss
+    and torque-error RMS [N m] (the loss works in units of the network's input scale)."""
+    return {"muscle_loss": float(total / steps), "muscle_torque_rms_Nm": float(rms / steps) * NETWORK_INPUT_SCALE}

@@ -30,11 +30,15 @@ def actor_critic_from_config(policy_config: dict, num_obs: int, num_actions: int
         k: tuple(v) if isinstance(v, list) else v for k, v in policy_config.items()}))
 
 
-def load_policy(payload: dict, path: str, num_obs: int, num_actions: int, device) -> ActorCritic:
-    """The policy (with its observation normaliser) of a ``train_policy.py`` export, checked against the env."""
+def _check_export(payload: dict, path: str) -> None:
     if payload.get("format") != POLICY_FORMAT:
         raise ValueError(f"{path}: not a {POLICY_FORMAT} export (format {payload.get('format')!r}); write one from "
                          f"its training checkpoint with scripts/train_policy.py --run <run> --export-only")
+
+
+def load_policy(payload: dict, path: str, num_obs: int, num_actions: int, device) -> ActorCritic:
+    """The policy (with its observation normaliser) of a ``train_policy.py`` export, checked against the env."""
+    _check_export(payload, path)
     if payload["num_obs"] != num_obs or payload["num_actions"] != num_actions:
         raise ValueError(f"{path}: policy for {payload['num_obs']} observations / {payload['num_actions']} actions, "
                          f"the environment has {num_obs} / {num_actions}")
@@ -67,9 +71,8 @@ def replace_muscle_network(policy_path: str, muscles_path: str, out_path: str) -
     same model) to ``out_path``, atomically; the payload records where its muscle network came from
     (``muscle_network_source``). Returns the payload written."""
     payload, donor = load_checkpoint(policy_path), load_checkpoint(muscles_path)
-    for path, p in ((policy_path, payload), (muscles_path, donor)):
-        if p.get("format") != POLICY_FORMAT:
-            raise ValueError(f"{path}: not a {POLICY_FORMAT} export (format {p.get('format')!r})")
+    _check_export(payload, policy_path)
+    _check_export(donor, muscles_path)
     shapes = {k: tuple(v.shape) for k, v in payload["muscle_network"].items()}
     donor_shapes = {k: tuple(v.shape) for k, v in donor["muscle_network"].items()}
     if shapes != donor_shapes:
