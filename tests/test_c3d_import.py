@@ -13,6 +13,8 @@ import warp as wp
 from gaitwarp.gait import (POSE_SIZE, C3DFileError, MarkerIK, SkeletonKinematics, calibrate_skeleton, cut_cycles,
                           detect_gait_events, encode_gait, harrington_hjc, import_trial, interpolate_joint_q,
                           plug_in_gait_marker_set, pose_layout, read_c3d, sacrum_trajectory)
+from gaitwarp.gait.angles import pelvis_zero_pose_tilt, sagittal_angles
+from gaitwarp.gait.markers import model_pelvis_geometry, pelvis_frame
 from gaitwarp.sim.reference_motion import ReferenceMotion, body_transforms, coordinate_layout
 from gaitwarp.sim.rotations import matrix_to_quat
 from gaitwarp.sim.spec import JointType
@@ -177,9 +179,18 @@ def test_marker_set_anatomy(spec):
             np.testing.assert_allclose(world[ms.index("R" + name[1:])], world[k] * [-1.0, 1.0, 1.0], atol=1e-3,
                                        err_msg=name)
     # Harrington's regression on the model's own ASIS/PSIS returns the model's hip joint centres.
-    hjc = harrington_hjc(*(world[ms.index(n)] for n in ("LASI", "RASI", "LPSI", "RPSI")))
+    pelvis = [world[ms.index(n)] for n in ("LASI", "RASI", "LPSI", "RPSI")]
+    hjc = harrington_hjc(*pelvis)
     np.testing.assert_allclose(hjc["LHJC"], spec.joint_position[spec.body_index("FemurL")], atol=1e-9)
     np.testing.assert_allclose(hjc["RHJC"], spec.joint_position[spec.body_index("FemurR")], atol=1e-9)
+    # Their Plug-in-Gait pelvic tilt at the zero pose (the forward axis's drop) is the one of the model's muscle
+    # landmarks, the PSIS PD sin(tilt) above the ASIS, and the sacrum at mid-PSIS.
+    _, axes = pelvis_frame(*pelvis)
+    tilt = pelvis_zero_pose_tilt(spec)
+    assert math.atan2(-axes[1, 2], axes[2, 2]) == pytest.approx(tilt, abs=1e-12)
+    depth = model_pelvis_geometry(spec)["depth"]
+    assert world[ms.index("LPSI"), 1] - world[ms.index("LASI"), 1] == pytest.approx(depth * math.sin(tilt), abs=1e-12)
+    np.testing.assert_allclose(world[ms.index("SACR")], 0.5 * (pelvis[2] + pelvis[3]), atol=1e-12)
     # Knee / ankle markers on the joint axis height, the heel behind the ankle, the toe in front.
     assert world[ms.index("LKNE"), 1] == pytest.approx(spec.joint_position[spec.body_index("TibiaL"), 1])
     assert world[ms.index("LHEE"), 2] < spec.joint_position[spec.body_index("TalusL"), 2] < world[ms.index("LTOE"), 2]
@@ -248,7 +259,7 @@ def test_joint_angles(imported, spec):
     t = imported.frame_time
     for side, s in (("left", "L"), ("right", "R")):
         knee = np.degrees(q[:, _coord(spec, f"Tibia{s}")])
-        hip_flexion = -np.degrees(q[:, _coord(spec, f"Femur{s}")])  # +Rx swings the thigh back
+        hip_flexion = sagittal_angles(spec, q, s)["hip"]  # against the Plug-in-Gait pelvis
         assert knee.min() > -10.0
         assert -25.0 <= hip_flexion.min() and hip_flexion.max() <= 50.0
         assert hip_flexion.max() - hip_flexion.min() > 30.0

@@ -2,7 +2,17 @@
 
 The model faces +z with +y up and +x to its left; the hip (D6), knee (revolute) and ankle (D6) joints'
 first axis is the lateral x axis of a world-aligned joint frame, for both legs. In clinical terms:
-hip flexion = -hip x-angle, knee flexion = +knee angle, ankle dorsiflexion = -ankle x-angle [deg].
+hip flexion = -hip x-angle + the pelvis's zero-pose tilt, knee flexion = +knee angle, ankle dorsiflexion =
+-ankle x-angle [deg].
+
+Plug-in-Gait measures the thigh against its pelvis frame, whose sagittal axis is the ASIS -> PSIS line, not
+against the hip's joint frame, which is world-aligned at the zero pose. The model's own anatomy puts the
+PSIS above the ASIS at the zero pose: the pelvis is tilted anteriorly there by :func:`pelvis_zero_pose_tilt`
+(11.5 deg), so a vertical thigh at the zero pose is 11.5 deg of Plug-in-Gait hip flexion. The hip's x-angle
+comes first in its Euler sequence, so the tilt adds to it exactly. The model's ASIS / PSIS markers
+(:mod:`gaitwarp.gait.markers`) carry the same tilt (turned with it about the hip axis), so the hip angle of
+a C3D trial does not depend on it: the IK turns the pelvis back by the tilt and the hip x-angle grows by as
+much. It does set the hip angle of motions given in joint coordinates (the BVH reference walk, simulations).
 """
 
 from __future__ import annotations
@@ -25,6 +35,47 @@ SAGITTAL = {"hip": ("Femur", -1.0, "HipAngles"), "knee": ("Tibia", 1.0, "KneeAng
 CYCLE_POINTS = 51
 """Samples per gait cycle (every 2 %, as the normative data)."""
 
+PELVIS_LANDMARK_MUSCLES = {"ASIS": ("L_Sartorius", "R_Sartorius"),
+                           "PSIS": ("L_Gluteus_Maximus", "R_Gluteus_Maximus")}
+"""Landmark -> (left, right) muscle whose origin (first waypoint, on the pelvis) marks it: the sartorius
+arises from the anterior superior iliac spine; the uppermost gluteus maximus band from the posterior iliac
+crest at the posterior superior iliac spine."""
+
+
+def _pelvis_origin(spec: MusculoskeletonSpec, muscle: str, landmark: str) -> np.ndarray:
+    """World position at the zero pose [m], [3], of a muscle's origin that marks a pelvis landmark."""
+    if muscle not in spec.muscle_name:
+        raise ValueError(f"pelvis tilt: the model has no muscle {muscle!r}, whose origin marks the {landmark}; "
+                         f"its muscles include {spec.muscle_name[:3]}")
+    w = int(spec.muscle_waypoint_start[spec.muscle_index(muscle)])
+    if int(spec.waypoint_body[w]) != spec.body_index("Pelvis"):
+        raise ValueError(f"pelvis tilt: the origin of {muscle!r} (the {landmark}) is on body "
+                         f"{spec.body_name[spec.waypoint_body[w]]!r}, not on the Pelvis")
+    return spec.waypoint_position[w]
+
+
+def pelvis_zero_pose_tilt(spec: MusculoskeletonSpec) -> float:
+    """Plug-in-Gait pelvic tilt of the model's pelvis at the zero pose [rad], anterior positive.
+
+    The tilt of the ASIS -> PSIS line from the horizontal, atan2(PSIS height - ASIS height, ASIS depth - PSIS
+    depth), from the muscle origins of :data:`PELVIS_LANDMARK_MUSCLES`, mean of the left and right sides. The
+    model's landmarks give 11.5 deg (the PSIS 2.6 cm above the ASIS over 12.8 cm of depth), about the
+    normative walking tilt (Schwartz 2008: 11.6 deg, band mid). It is sensitive to the point taken for the
+    ASIS: the ASIS marker that :mod:`gaitwarp.gait.markers` placed by inverting Harrington's regression in
+    an untilted pelvis frame (y 1.020 m, z 0.036 m: 1.0 cm above and 0.4 cm in front of the sartorius
+    origin) gives 6.8 deg against the same PSIS.
+
+    Raises:
+        ValueError: if the model lacks one of the muscles, or its origin is not on the pelvis.
+    """
+    tilts = []
+    for asis_muscle, psis_muscle in zip(PELVIS_LANDMARK_MUSCLES["ASIS"], PELVIS_LANDMARK_MUSCLES["PSIS"]):
+        asis = _pelvis_origin(spec, asis_muscle, "ASIS")
+        psis = _pelvis_origin(spec, psis_muscle, "PSIS")
+        # The PSIS above the ASIS: the pelvis is turned front-down, an anterior (positive) tilt.
+        tilts.append(np.arctan2(psis[1] - asis[1], asis[2] - psis[2]))
+    return float(np.mean(tilts))
+
 
 def sagittal_coordinates(spec: MusculoskeletonSpec, side: str) -> dict[str, int]:
     """Index into joint_q [.., 57] of each sagittal angle of one leg (``side`` "L" or "R")."""
@@ -40,9 +91,12 @@ def sagittal_coordinates(spec: MusculoskeletonSpec, side: str) -> dict[str, int]
 
 
 def sagittal_angles(spec: MusculoskeletonSpec, joint_q: np.ndarray, side: str) -> dict[str, np.ndarray]:
-    """Clinical sagittal angles [deg] of one leg for each frame of joint_q [F, 57]."""
+    """Clinical sagittal angles [deg] of one leg for each frame of joint_q [F, 57] (hip flexion against the
+    Plug-in-Gait pelvis, see the module docstring)."""
     coords = sagittal_coordinates(spec, side)
-    return {j: np.degrees(SAGITTAL[j][1] * np.asarray(joint_q)[:, c]) for j, c in coords.items()}
+    offset_deg = {"hip": np.degrees(pelvis_zero_pose_tilt(spec))}
+    return {j: np.degrees(SAGITTAL[j][1] * np.asarray(joint_q)[:, c]) + offset_deg.get(j, 0.0)
+            for j, c in coords.items()}
 
 
 def cycle_curve(values: np.ndarray, times: np.ndarray, start: float, end: float) -> np.ndarray:

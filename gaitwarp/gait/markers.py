@@ -1,10 +1,11 @@
 """A Plug-in-Gait lower-body marker set on the skeleton, and its calibration from a static trial.
 
 Marker placement (:func:`plug_in_gait_marker_set`): each marker is attached to one body and placed at the
-zero pose from the model's own landmarks (its joint origins and body boxes), then stored in that body's frame
-for the reference anatomy (it scales with its body, like a muscle anchor). Sides: the model's left is +x,
-forward +z, up +y; ``lat`` below is +x for L and -x for R, r the marker radius (marker centres sit one radius
-off the skin). HJC/KJC/AJC are the hip, knee and ankle joint origins of the model.
+zero pose from the model's own landmarks (its joint origins, body boxes, and the muscle origins that set the
+pelvis's tilt), then stored in that body's frame for the reference anatomy (it scales with its body, like a
+muscle anchor). Sides: the model's left is +x, forward +z, up +y; ``lat`` below is +x for L and -x for R, r
+the marker radius (marker centres sit one radius off the skin). HJC/KJC/AJC are the hip, knee and ankle joint
+origins of the model.
 
 =========  ===========  ============================================================================
 marker     body         placement (why)
@@ -12,9 +13,13 @@ marker     body         placement (why)
 ASI        Pelvis       ASIS: Harrington et al. (2007) inverted on the model: pelvis width PW (inter-ASIS) =
                         (HJC half width - 7.3 mm) / 0.33, depth PD = 0.62 PW (adult ASIS-PSIS depth; the
                         sample subject has 0.61); ASIS = HJC + 0.33 PW + 7.3 mm lateral, 0.30 PW + 10.9 mm
-                        up, 0.24 PD + 9.9 mm forward, i.e. at the pelvis box's front corners (x = +-PW/2)
-PSI        Pelvis       PSIS: PD behind the ASIS at their height (zero pose = zero Plug-in-Gait pelvic tilt),
-                        +-0.2 PW from the midline (inter-PSIS ~ 0.4 PW)
+                        up, 0.24 PD + 9.9 mm forward along the Plug-in-Gait pelvis axes, which the zero
+                        pose tilts anteriorly (front down) by T = 11.5 deg (``pelvis_zero_pose_tilt``,
+                        from the model's muscle origins at the ASIS and PSIS): at the pelvis box's front
+                        corners (x = +-PW/2), within 1 mm of the sartorius origin's height
+PSI        Pelvis       PSIS: PD behind the ASIS along that frame's sagittal axis, so PD cos T behind and
+                        PD sin T above them (the zero pose has Plug-in-Gait pelvic tilt T), +-0.2 PW from
+                        the midline (inter-PSIS ~ 0.4 PW)
 SACR       Pelvis       midpoint of the PSIS
 THI        Femur        thigh wand: 2/3 of the way from HJC to KJC, lateral femur-box face + r (refined)
 KNE        Femur        lateral epicondyle: KJC + lat (knee width / 2 + r), knee width = tibia box width
@@ -71,6 +76,7 @@ import numpy as np
 
 from ..sim.rotations import quat_to_matrix
 from ..sim.spec import MusculoskeletonSpec
+from .angles import pelvis_zero_pose_tilt
 from .c3d_trial import MarkerTrial
 from .marker_ik import LEG_BODIES, MarkerIK, SkeletonKinematics, body_scale_vectors
 
@@ -162,8 +168,13 @@ def _nominal(spec: MusculoskeletonSpec, r: float) -> list[tuple[str, str, bool, 
     pw, pd = geo["width"], geo["depth"]
     h = HARRINGTON
     mid_hjc = 0.5 * (spec.joint_position[spec.body_index("FemurL")] + spec.joint_position[spec.body_index("FemurR")])
-    # Mid-ASIS from the HJC (inverse of the regression; HJC = mid-ASIS + offsets).
-    mid_asis = mid_hjc - np.array([0.0, h["si_pw"] * pw + h["si_c"], h["ap_pd"] * pd + h["ap_c"]])
+    # The regression's offsets are along the Plug-in-Gait pelvis axes: at the zero pose the model's axes turned
+    # front-down about the lateral axis by the pelvis's tilt (columns: lateral-left, up, forward).
+    tilt = pelvis_zero_pose_tilt(spec)
+    axes = np.array([[1.0, 0.0, 0.0], [0.0, np.cos(tilt), -np.sin(tilt)], [0.0, np.sin(tilt), np.cos(tilt)]])
+    # Mid-ASIS from the HJC (inverse of the regression; HJC = mid-ASIS + axes @ offsets).
+    mid_asis = mid_hjc - axes @ np.array([0.0, h["si_pw"] * pw + h["si_c"], h["ap_pd"] * pd + h["ap_c"]])
+    mid_psis = mid_asis - pd * axes[:, 2]
     psis_half = 0.2 * pw
     for side, lat in (("L", 1.0), ("R", -1.0)):
         x = np.array([lat, 0.0, 0.0])
@@ -190,8 +201,8 @@ def _nominal(spec: MusculoskeletonSpec, r: float) -> list[tuple[str, str, bool, 
 
         out += [
             (f"{side}ASI", "Pelvis", True, mid_asis + x * pw / 2, "Harrington inverse, front corner"),
-            (f"{side}PSI", "Pelvis", True, mid_asis + x * psis_half - np.array([0.0, 0.0, pd]),
-             "PD behind ASIS, same height, 0.2 PW lateral"),
+            (f"{side}PSI", "Pelvis", True, mid_psis + x * psis_half,
+             "PD behind ASIS along the tilted pelvis axis, 0.2 PW lateral"),
             (f"{side}THI", f"Femur{side}", False, at(lat * (femur_lat + r), *(kjc + (hjc - kjc) / 3.0)[1:]),
              "lateral thigh, lower third"),
             (f"{side}KNE", f"Femur{side}", True, kjc + x * (knee_half + r), "lateral epicondyle"),
@@ -225,7 +236,7 @@ def _nominal(spec: MusculoskeletonSpec, r: float) -> list[tuple[str, str, bool, 
              "5th metatarsal head, lateral"),
             (f"{side}HLX", f"FootThumb{side}", False, at(thumb[0], h_hi[1] + r, thumb[2] + 0.03), "hallux"),
         ]
-    out.append(("SACR", "Pelvis", True, mid_asis - np.array([0.0, 0.0, pd]), "mid PSIS"))
+    out.append(("SACR", "Pelvis", True, mid_psis, "mid PSIS"))
     return out
 
 
