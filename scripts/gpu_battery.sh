@@ -51,7 +51,8 @@ case "$step" in
     split -b 15m "$run/checkpoint.pt" "$res/ckpt.part."
     # The compiled kernels, to carry to the next fresh machine (saves ~95 s of compilation there): copy
     # warp_cache.tar.xz to .gpu/ here, carry it with the first part, and unpack it in that call with
-    # `mkdir -p ~/.cache && tar -xJf .gpu/warp_cache.tar.xz -C ~/.cache`.
+    # `mkdir -p ~/.cache && tar -xJf .gpu/warp_cache.tar.xz -C ~/.cache`. A checkout without one can make
+    # one on the CPU, `python scripts/precompile_cuda.py` (3.5 min; the kernels the CPU run loads only).
     cache=$(python3 -c "import warp as wp; wp.config.quiet = True; wp.init(); print(wp.config.kernel_cache_dir)" 2>/dev/null | tail -1) || true
     [ -d "$cache" ] || { echo "no Warp kernel cache found: not kept"; exit 0; }
     # Stored as warp/<version>, where Warp looks by default, whichever cache folder the run used.
