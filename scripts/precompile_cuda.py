@@ -39,6 +39,7 @@ def main(argv=None):
     # Before Warp is imported: the cache of this run only, <root>/warp/<version>.
     os.environ["WARP_CACHE_PATH"] = os.path.join(root, "warp")
     import warp as wp
+    # Warp has no public hook on module loads; its Module class is private (pinned Warp version: pyproject).
     from warp._src.context import Module
 
     original_load = Module.load
