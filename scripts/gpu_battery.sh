@@ -52,7 +52,7 @@ case "$step" in
     # The compiled kernels, to carry to the next fresh machine (saves ~95 s of compilation there): copy
     # warp_cache.tar.xz to .gpu/ here, carry it with the first part, and unpack it in that call with
     # `mkdir -p ~/.cache && tar -xJf .gpu/warp_cache.tar.xz -C ~/.cache`. A checkout without one can make
-    # one on the CPU, `python scripts/precompile_cuda.py` (3.5 min; the kernels the CPU run loads only).
+    # one on the CPU, `python scripts/precompile_cuda.py` (4 min; the kernels the CPU run launches only).
     cache=$(python3 -c "import warp as wp; wp.config.quiet = True; wp.init(); print(wp.config.kernel_cache_dir)" 2>/dev/null | tail -1) || true
     [ -d "$cache" ] || { echo "no Warp kernel cache found: not kept"; exit 0; }
     # Stored as warp/<version>, where Warp looks by default, whichever cache folder the run used.
@@ -61,4 +61,7 @@ case "$step" in
       | xz -T0 -6 > "$out/warp_cache.tar.xz"
     [ "$(stat -c %s "$out/warp_cache.tar.xz")" -le 15728640 ] || { echo "kernel cache over 15 MB: not kept"; rm "$out/warp_cache.tar.xz"; } ;;
   *) echo "unknown step $step (check|recondition|bench|train)"; exit 2 ;;
-esac 2>&1 | { grep -v '^Module ' || true; }
+# Warp's module-load lines are counted, not printed: how much a carried kernel cache saved.
+esac 2>&1 | awk '/^Module .* load on device/ { if (/\(compiled\)/) built++; else loaded++; next }
+  { print; fflush() }
+  END { if (built + loaded) printf "Warp modules: %d compiled, %d from the kernel cache\n", built, loaded }'
