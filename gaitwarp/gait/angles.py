@@ -61,9 +61,7 @@ def pelvis_zero_pose_tilt(spec: MusculoskeletonSpec) -> float:
     depth), from the muscle origins of :data:`PELVIS_LANDMARK_MUSCLES`, mean of the left and right sides. The
     model's landmarks give 11.5 deg (the PSIS 2.6 cm above the ASIS over 12.8 cm of depth), about the
     normative walking tilt (Schwartz 2008: 11.6 deg, band mid). It is sensitive to the point taken for the
-    ASIS: the ASIS marker that :mod:`gaitwarp.gait.markers` placed by inverting Harrington's regression in
-    an untilted pelvis frame (y 1.020 m, z 0.036 m: 1.0 cm above and 0.4 cm in front of the sartorius
-    origin) gives 6.8 deg against the same PSIS.
+    ASIS: one 1 cm higher gives 6.8 deg (reports/policy_training.md, session 8).
 
     Raises:
         ValueError: if the model lacks one of the muscles, or its origin is not on the pelvis.
