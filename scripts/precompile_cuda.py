@@ -42,17 +42,14 @@ def main(argv=None):
         os.environ["WARP_CACHE_PATH"] = os.path.join(root, "warp")
         import warp as wp
 
-        compiled = set()
-
         def compile_for_gpu(module, block_dim):
-            """Compiles ``module`` for the GPU at the block size a CUDA launch asking for ``block_dim`` uses."""
+            """Compiles ``module`` for the GPU at the block size a CUDA launch asking for ``block_dim`` uses
+            (Warp skips the variants already in the cache)."""
             if block_dim is None or block_dim <= 0:
                 block_dim = module.options["block_dim"]
-            key = (module.name, module.get_module_hash(block_dim), block_dim)
-            if key not in compiled:
-                compiled.add(key)
-                # As Module.load does for a CUDA device (Warp has no public call for a given block size).
-                module._compile(None, output_arch=args.arch, options=module.resolved_options[block_dim])
+            module.get_module_hash(block_dim)  # resolves this variant's options, as Module.load does first
+            # As Module.load does for a CUDA device (Warp has no public call for a given block size).
+            module._compile(None, output_arch=args.arch, options=module.resolved_options[block_dim])
 
         def compiling(launch):
             def wrapped(kernel, *a, **k):
@@ -91,7 +88,7 @@ def main(argv=None):
         finally:
             if os.path.exists(partial):
                 os.remove(partial)
-    print(f"{len(compiled)} module variants compiled for sm_{args.arch}, {len(cubins)} CUBINs in {args.out} "
+    print(f"{len(cubins)} module variants compiled for sm_{args.arch} in {args.out} "
           f"({os.path.getsize(args.out) / 2 ** 20:.1f} MiB)")
 
 

@@ -91,10 +91,10 @@ def sagittal_coordinates(spec: MusculoskeletonSpec, side: str) -> dict[str, int]
 def sagittal_angles(spec: MusculoskeletonSpec, joint_q: np.ndarray, side: str) -> dict[str, np.ndarray]:
     """Clinical sagittal angles [deg] of one leg for each frame of joint_q [F, 57] (hip flexion against the
     Plug-in-Gait pelvis, see the module docstring)."""
-    coords = sagittal_coordinates(spec, side)
-    offset_deg = {"hip": np.degrees(pelvis_zero_pose_tilt(spec))}
-    return {j: np.degrees(SAGITTAL[j][1] * np.asarray(joint_q)[:, c]) + offset_deg.get(j, 0.0)
-            for j, c in coords.items()}
+    angles = {j: np.degrees(SAGITTAL[j][1] * np.asarray(joint_q)[:, c])
+              for j, c in sagittal_coordinates(spec, side).items()}
+    angles["hip"] += np.degrees(pelvis_zero_pose_tilt(spec))
+    return angles
 
 
 def cycle_curve(values: np.ndarray, times: np.ndarray, start: float, end: float) -> np.ndarray:

@@ -74,6 +74,7 @@ import dataclasses
 
 import numpy as np
 
+from ..sim.reference_motion import axis_angle_to_matrix
 from ..sim.rotations import quat_to_matrix
 from ..sim.spec import MusculoskeletonSpec
 from .angles import pelvis_zero_pose_tilt
@@ -170,8 +171,7 @@ def _nominal(spec: MusculoskeletonSpec, r: float) -> list[tuple[str, str, bool, 
     mid_hjc = 0.5 * (spec.joint_position[spec.body_index("FemurL")] + spec.joint_position[spec.body_index("FemurR")])
     # The regression's offsets are along the Plug-in-Gait pelvis axes: at the zero pose the model's axes turned
     # front-down about the lateral axis by the pelvis's tilt (columns: lateral-left, up, forward).
-    tilt = pelvis_zero_pose_tilt(spec)
-    axes = np.array([[1.0, 0.0, 0.0], [0.0, np.cos(tilt), -np.sin(tilt)], [0.0, np.sin(tilt), np.cos(tilt)]])
+    axes = axis_angle_to_matrix(np.array([1.0, 0.0, 0.0]), pelvis_zero_pose_tilt(spec))
     # Mid-ASIS from the HJC (inverse of the regression; HJC = mid-ASIS + axes @ offsets).
     mid_asis = mid_hjc - axes @ np.array([0.0, h["si_pw"] * pw + h["si_c"], h["ap_pd"] * pd + h["ap_c"]])
     mid_psis = mid_asis - pd * axes[:, 2]
