@@ -43,28 +43,39 @@ from gaitwarp.sim.usd_asset import load_usd_asset  # noqa: E402
 
 
 class _Curriculum:
-    """Checkpointable curriculum state: the anatomy level grows by 1 / ``iterations`` per PPO iteration; with a
-    ``gate`` > 0, only in iterations whose rollouts fell less than ``gate`` times per agent and second, so the
-    anatomies widen once the policy keeps the bodies it has up (a checkpointed choice, like the env options)."""
+    """Checkpointable curriculum state. While the virtual assistance is on (``GaitEnv.assistance_level`` > 0) it
+    drops by 1 / ``assistance_iterations`` per PPO iteration and the anatomies stay as they are; then the
+    anatomy level grows by 1 / ``iterations`` per iteration. With a ``gate`` > 0 either moves only in
+    iterations whose rollouts fell less than ``gate`` times per agent and second (while assisted, the
+    assisted agents' falls), so the help goes and the anatomies widen once the policy keeps the bodies it has
+    up (a checkpointed choice, like the env options)."""
 
-    def __init__(self, env: GaitEnv, iterations: int, gate: float):
+    def __init__(self, env: GaitEnv, iterations: int, gate: float, assistance_iterations: int):
         self.env, self.iterations, self.gate = env, iterations, gate
+        self.assistance_iterations = assistance_iterations
 
     def __call__(self, trainer: Trainer, log: dict) -> None:
-        if self.gate > 0.0 and "episode/falls_per_agent_s" not in log:
-            raise KeyError("a gated curriculum needs the env's episode/falls_per_agent_s in the training log")
-        if self.gate == 0.0 or log["episode/falls_per_agent_s"] < self.gate:
-            self.env.curriculum_level = min(1.0, self.env.curriculum_level + 1.0 / max(1, self.iterations))
+        assisted = self.env.assistance_level > 0.0
+        falls = "episode/assisted_falls_per_agent_s" if assisted else "episode/falls_per_agent_s"
+        if self.gate > 0.0 and falls not in log:
+            raise KeyError(f"a gated curriculum needs the env's {falls} in the training log")
+        if self.gate == 0.0 or log[falls] < self.gate:
+            if assisted:
+                self.env.assistance_level = max(0.0, self.env.assistance_level - 1.0 / max(1, self.assistance_iterations))
+            else:
+                self.env.curriculum_level = min(1.0, self.env.curriculum_level + 1.0 / max(1, self.iterations))
         log["curriculum_level"] = self.env.curriculum_level
+        log["assistance_level"] = self.env.assistance_level
 
     def state_dict(self) -> dict:
-        return {"level": self.env.curriculum_level, "gate": self.gate}
+        return {"level": self.env.curriculum_level, "gate": self.gate, "assistance": self.env.assistance_level}
 
     def load_state_dict(self, state: dict) -> None:
-        # Checkpoints from before --curriculum-gate had no gate.
+        # Checkpoints from before --curriculum-gate had no gate, from before --assistance no assistance.
         _check_same("curriculum gate", {"gate": state.get("gate", 0.0)}, {"gate": self.gate},
                     "pass the same --curriculum-gate")
         self.env.curriculum_level = float(state["level"])
+        self.env.assistance_level = float(state.get("assistance", 0.0))
 
 
 def _check_same(what: str, saved: dict, now: dict, hint: str) -> None:
@@ -136,6 +147,7 @@ def export_policy(checkpoint_path: str, policy_path: str) -> None:
     network = load_muscle_network({"muscle_network": network_state}, "cpu")
     save_policy(policy_path, actor_critic, policy_config, network, num_obs, num_actions,
                 iteration=state["iteration"], curriculum_level=state["extra"]["curriculum"]["level"],
+                assistance_level=state["extra"]["curriculum"].get("assistance", 0.0),
                 env_config=state["extra"]["env_config"])
 
 
@@ -150,6 +162,11 @@ def main(argv=None):
     parser.add_argument("--curriculum-gate", type=float, default=0.0,
                         help="widen the anatomies only in iterations with fewer falls per agent and second than "
                              "this (0: every iteration)")
+    parser.add_argument("--assistance", type=float, default=0.0,
+                        help="a new run's starting level in [0, 1] of the virtual assistance on the pelvis "
+                             "(gaitwarp.kernels.assistance; 0: none), lowered to 0 before the anatomies widen")
+    parser.add_argument("--assistance-iterations", type=int, default=300,
+                        help="iterations from --assistance 1 to none (gated like the anatomies)")
     parser.add_argument("--sampling", choices=[m.value for m in SamplingMode], default="uniform")
     parser.add_argument("--muscle-buffer", type=int, default=200_000, help="muscle-network tuples kept")
     parser.add_argument("--muscle-warmup", type=int, default=20,
@@ -175,6 +192,8 @@ def main(argv=None):
     args = parser.parse_args(argv)
     if args.curriculum_gate < 0.0:
         parser.error(f"--curriculum-gate must be >= 0 (falls per agent and second; 0: ungated), got {args.curriculum_gate}")
+    if not 0.0 <= args.assistance <= 1.0:
+        parser.error(f"--assistance must be in [0, 1], got {args.assistance}")
     if args.init_muscles_only and not args.init_from:
         parser.error("--init-muscles-only needs --init-from")
     os.makedirs(args.run, exist_ok=True)
@@ -202,11 +221,11 @@ def main(argv=None):
     env_config = env_config_from(args.env, resumed["extra"]["env_config"] if resumed
                                  else init["env_config"] if init else None)
     env = GaitEnv(spec, args.envs, reference, network, sampler, device=args.device, config=env_config,
-                  seed=args.seed, curriculum_level=0.0)
+                  seed=args.seed, curriculum_level=0.0, assistance_level=args.assistance)
     muscle_trainer = MuscleNetworkTrainer(network, arm_layout.entry_muscle, arm_layout.entry_dof, spec.dof_count,
                                           MuscleTrainingConfig(capacity=args.muscle_buffer))
     env.muscle_tuple_sink = muscle_trainer.add
-    curriculum = _Curriculum(env, args.curriculum_iterations, args.curriculum_gate)
+    curriculum = _Curriculum(env, args.curriculum_iterations, args.curriculum_gate, args.assistance_iterations)
     generator = torch.Generator().manual_seed(args.seed)
     if fresh and init is None and args.muscle_warmup:
         log = muscle_trainer.warm_start(env.reference_tuples, args.muscle_warmup, generator=generator,

@@ -55,14 +55,14 @@ def _storage(state: dict) -> dict:
 
 def save_policy(path: str, actor_critic: ActorCritic, policy_config: dict, network: MuscleCoordinationNetwork,
                 num_obs: int, num_actions: int, *, iteration: int = 0, curriculum_level: float = 0.0,
-                env_config: dict | None = None) -> None:
+                assistance_level: float = 0.0, env_config: dict | None = None) -> None:
     """Writes the small file atomically: policy and value with the observation normaliser, the muscle network,
-    the PPO iteration and anatomy curriculum level they were trained to."""
+    the PPO iteration, anatomy curriculum level and virtual-assistance level they were trained to."""
     save_checkpoint(path, {
         "format": POLICY_FORMAT, "policy": _storage(actor_critic.state_dict()), "policy_config": policy_config,
         "muscle_network": _storage(network.state_dict()),
         "num_obs": num_obs, "num_actions": num_actions, "iteration": iteration,
-        "curriculum_level": curriculum_level, "env_config": env_config or {},
+        "curriculum_level": curriculum_level, "assistance_level": assistance_level, "env_config": env_config or {},
     })
 
 

@@ -20,6 +20,7 @@ import numpy as np
 import torch
 import warp as wp
 
+from ..kernels import assistance
 from ..learn.checkpoint import load_checkpoint
 from ..learn.muscle_net import NETWORK_INPUT_SCALE, MuscleCoordinationNetwork
 from ..learn.policy_io import load_muscle_network, load_policy
@@ -75,6 +76,20 @@ class GaitEnvConfig:
     """r_step = exp(-w |foot position - reference foot position|^2 [m^2]), pelvis-relative, both feet."""
     metabolic_weight: float = 8.0
     """r_metabolic = exp(-w mean(|activation|)^2) (Generative GaitNet)."""
+    assistance_height_stiffness: float = 100.0
+    """Virtual assistance (:mod:`gaitwarp.kernels.assistance`) at level 1: pelvis height support [1/s^2 per kg]
+    toward the reference pelvis height (10 cm low: the body's weight) ..."""
+    assistance_height_damping: float = 20.0
+    """... with damping of the pelvis's vertical velocity [1/s per kg];"""
+    assistance_tilt_stiffness: float = 4.0
+    """pelvis up axis toward the reference's (in the agent's heading) [N m/(rad kg)] ..."""
+    assistance_tilt_damping: float = 0.4
+    """... with damping of the pelvis's pitch and roll rates [N m s/(rad kg)];"""
+    assistance_velocity_gain: float = 2.0
+    """whole-body horizontal COM velocity toward the requested forward speed [1/s per kg]."""
+    unassisted_every: int = 8
+    """Every this-many-th agent walks without assistance whatever the level: the training's measure of the
+    policy on its own (``episode/unassisted_falls_per_agent_s``)."""
 
 
 class GaitEnv(VecEnv):
@@ -92,18 +107,22 @@ class GaitEnv(VecEnv):
         seed: Seed of the environment's own random numbers (phases, conditions).
         conditions: The agents' first conditions; drawn from ``sampler`` at ``curriculum_level`` if None.
         curriculum_level: Anatomy curriculum in [0, 1] of the conditions the sampler draws (0 healthy).
+        assistance_level: Level in [0, 1] of the virtual assistance on the pelvis (0 none; the trainer lowers it).
     """
 
     def __init__(self, spec: MusculoskeletonSpec, num_envs: int, reference: ReferenceMotion,
                  network: MuscleCoordinationNetwork, sampler: ConditionSampler, *, device: str | None = None,
                  config: GaitEnvConfig | None = None, sim_config: SimulatorConfig | None = None, seed: int = 0,
-                 conditions: Conditions | None = None, curriculum_level: float = 1.0):
+                 conditions: Conditions | None = None, curriculum_level: float = 1.0,
+                 assistance_level: float = 0.0):
         self.config = config or GaitEnvConfig()
         self.spec, self.reference, self.sampler = spec, reference, sampler
         self.generator_device = wp.device_to_torch(wp.get_device(device))
         self.generator = torch.Generator(device=self.generator_device).manual_seed(seed)
         self.curriculum_level = curriculum_level
         """Anatomy curriculum in [0, 1] for newly sampled conditions (the trainer raises it)."""
+        self.assistance_level = assistance_level
+        """Virtual assistance in [0, 1] on the assisted agents' pelvises (the trainer lowers it)."""
         if conditions is None:
             conditions = sampler.sample(num_envs, self.generator, level=self.curriculum_level)
         self.msm = build_model(spec, num_envs, device=device, conditions=conditions)
@@ -146,6 +165,16 @@ class GaitEnv(VecEnv):
         self.balance_gains = self.config.balance_feedback * torch.tensor(TUNED_GAINS, device=self.device).repeat(num_envs, 1)
         """Balance-feedback gains of each agent, [A, 10] (:data:`gaitwarp.sim.balance.GAIN_NAMES`)."""
         self._body_mass = wp.to_torch(self.msm.model.body_mass).view(num_envs, self.msm.body_count)
+        if self.config.unassisted_every < 1:
+            raise ValueError(f"GaitEnvConfig.unassisted_every must be >= 1 (1: no agent assisted), "
+                             f"got {self.config.unassisted_every}")
+        self.assisted = torch.arange(num_envs, device=self.device) % self.config.unassisted_every != 0
+        """Agents the virtual assistance acts on at a level above 0, [A] bool (agent 0 never is)."""
+        # Counts as device tensors: a Python number from a tensor would synchronise with the host.
+        self._unassisted_count = (~self.assisted).sum().float()
+        self._assisted_count = self.assisted.sum().float().clamp(min=1.0)
+        self._assistance = {name: wp.zeros(num_envs, dtype=dtype, device=self.sim.device) for name, dtype in
+                            (("up", wp.vec3), ("height", float), ("velocity", wp.vec3), ("level", float))}
         self._graph = None
         self._cycle_spread = None
         self.muscle_tuple_sink = None
@@ -247,9 +276,36 @@ class GaitEnv(VecEnv):
         self.average_velocity = torch.where(mask, self.target_speed(), self.average_velocity)
         self._head_velocity = torch.where(mask[:, None], self.sim.torch("body_qd")[:, self._head, :3], self._head_velocity)
 
+    def _substep_control(self, sim: Simulator) -> None:
+        """The muscle network, then the virtual assistance's pelvis wrenches (a no-op at level 0)."""
+        self.controller(sim)
+        cfg, a = self.config, self._assistance
+        wp.launch(assistance.apply_pelvis_assistance, dim=self.num_envs, device=sim.device, inputs=[
+            self.msm.body_count, cfg.assistance_height_stiffness, cfg.assistance_height_damping,
+            cfg.assistance_tilt_stiffness, cfg.assistance_tilt_damping, cfg.assistance_velocity_gain,
+            sim.state.body_q, sim.state.body_qd, self.msm.model.body_mass, a["up"], a["height"], a["velocity"],
+            a["level"]], outputs=[sim.state.body_f])
+
+    def _set_assistance(self, reference_q: torch.Tensor) -> None:
+        """The assistance's targets for this control step from the reference pose [A, coords] at the phase:
+        its pelvis height, its pelvis up axis turned into the agent's heading, the requested speed along it."""
+        level = wp.to_torch(self._assistance["level"])
+        level.copy_(self.assisted * self.assistance_level)
+        if self.assistance_level == 0.0:
+            return
+        pelvis = self.sim.torch("body_q")[:, 0, 3:7]
+        cos, sin = torch_heading(pelvis)
+        reference_pelvis = reference_q[:, 3:7]
+        up = torch_to_heading_frame(torch_quat_rotate(reference_pelvis, self._up), *torch_heading(reference_pelvis))
+        # Back from the heading frame to the world: the inverse rotation is the one by -yaw.
+        wp.to_torch(self._assistance["up"]).copy_(torch_to_heading_frame(up, cos, -sin))
+        wp.to_torch(self._assistance["height"]).copy_(reference_q[:, 1])
+        forward = torch.stack([sin, torch.zeros_like(sin), cos], dim=1)
+        wp.to_torch(self._assistance["velocity"]).copy_(self.target_speed()[:, None] * forward)
+
     def _substeps(self) -> None:
         for _ in range(self.config.substeps):
-            self.sim.step(controller=self.controller)
+            self.sim.step(controller=self._substep_control)
 
     def _advance(self) -> None:
         if not self.sim.device.is_cuda:
@@ -273,6 +329,7 @@ class GaitEnv(VecEnv):
             target = target + self.balance.offsets(self.sim.torch("body_q"), self.sim.torch("body_qd"), self._body_mass,
                                                    self.phase, self.target_speed(), self.balance_gains)
         wp.to_torch(self.controller.target_q).copy_(target)
+        self._set_assistance(reference_q)
         self._head_velocity = self.sim.torch("body_qd")[:, self._head, :3].clone()
         self._advance()
         if self.muscle_tuple_sink is not None:
@@ -303,6 +360,10 @@ class GaitEnv(VecEnv):
         # round (then every agent is also truncated once a round, and the trainer's mean episode length
         # reads half the round whatever the policy does).
         episode = {"falls_per_agent_s": fallen.float().mean() / self.control_dt,
+                   "assisted_falls_per_agent_s": (fallen & self.assisted).float().sum() / self._assisted_count
+                   / self.control_dt,
+                   "unassisted_falls_per_agent_s": (fallen & ~self.assisted).float().sum() / self._unassisted_count
+                   / self.control_dt,
                    **{f"reward_{k}": v.mean() for k, v in terms.items()}}
         extras = {"time_outs": time_out, "reward_terms": terms, "episode": episode}
         return self._observation(), reward, done, extras
@@ -391,7 +452,8 @@ def policy_environment(policy_path: str, spec: MusculoskeletonSpec, reference: R
     config = {**config, **(env_options or {})}
     env = GaitEnv(spec, conditions.agent_count, reference, load_muscle_network(payload, torch_device), sampler,
                   device=device, config=GaitEnvConfig(**config), seed=seed, conditions=conditions,
-                  curriculum_level=float(payload.get("curriculum_level", 1.0)))
+                  curriculum_level=float(payload.get("curriculum_level", 1.0)),
+                  assistance_level=float(payload.get("assistance_level", 0.0)) if as_trained else 0.0)
     return env, load_policy(payload, policy_path, env.num_obs, env.num_actions, torch_device)
 
 
