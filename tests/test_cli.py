@@ -232,8 +232,8 @@ def test_gated_curriculum_widens_only_in_iterations_with_few_falls():
     spec = importlib.util.spec_from_file_location("train_policy", cli.REPO / "scripts" / "train_policy.py")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
-    env = types.SimpleNamespace(curriculum_level=0.0)
-    gated, log = module._Curriculum(env, 4, gate=0.2), {}
+    env = types.SimpleNamespace(curriculum_level=0.0, assistance_level=0.0)
+    gated, log = module._Curriculum(env, 4, gate=0.2, assistance_iterations=2), {}
     for falls in (0.5, 0.1, 0.3, 0.1, 0.1, 0.1, 0.1, 0.1):
         log = {"episode/falls_per_agent_s": falls}
         gated(None, log)
@@ -244,7 +244,7 @@ def test_gated_curriculum_widens_only_in_iterations_with_few_falls():
     assert env.curriculum_level == pytest.approx(0.25)
     with pytest.raises(KeyError, match="falls_per_agent_s"):
         gated(None, {})  # an env that does not report falls cannot gate
-    ungated = module._Curriculum(env, 4, gate=0.0)
+    ungated = module._Curriculum(env, 4, gate=0.0, assistance_iterations=2)
     ungated(None, {"episode/falls_per_agent_s": 9.0})
     assert env.curriculum_level == pytest.approx(0.5)
     # The gate is part of the run: resuming with another one is an error naming it; older checkpoints had none.
@@ -252,3 +252,27 @@ def test_gated_curriculum_widens_only_in_iterations_with_few_falls():
     assert env.curriculum_level == 0.75
     with pytest.raises(SystemExit, match="curriculum gate"):
         gated.load_state_dict({"level": 0.75})
+
+
+def test_assistance_goes_before_the_anatomies_widen_gated_by_the_assisted_falls():
+    import importlib.util
+    import types
+
+    spec = importlib.util.spec_from_file_location("train_policy", cli.REPO / "scripts" / "train_policy.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    env = types.SimpleNamespace(curriculum_level=0.0, assistance_level=1.0)
+    curriculum = module._Curriculum(env, 4, gate=0.2, assistance_iterations=2)
+    levels = []
+    # While assisted, the assisted agents' falls gate (the unassisted ones fall often, and do not count);
+    # once the assistance is gone, all agents' falls.
+    for assisted_falls, falls in ((0.1, 0.9), (0.5, 0.9), (0.1, 0.9), (0.9, 0.1)):
+        log = {"episode/assisted_falls_per_agent_s": assisted_falls, "episode/falls_per_agent_s": falls}
+        curriculum(None, log)
+        levels.append((log["assistance_level"], log["curriculum_level"]))
+    assert levels == [(0.5, 0.0), (0.5, 0.0), (0.0, 0.0), (0.0, 0.25)]
+    assert curriculum.state_dict() == {"level": 0.25, "gate": 0.2, "assistance": 0.0}
+    curriculum.load_state_dict({"level": 0.5, "gate": 0.2, "assistance": 0.75})
+    assert (env.curriculum_level, env.assistance_level) == (0.5, 0.75)
+    curriculum.load_state_dict({"level": 0.5, "gate": 0.2})  # from before the assistance: none
+    assert env.assistance_level == 0.0
