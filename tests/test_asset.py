@@ -35,6 +35,9 @@ _POS_TOL = 1e-9
 """Body and joint frames [m]: the asset stores them as double3."""
 _WAYPOINT_TOL = 1e-6
 """Waypoint positions [m]."""
+_QUAT_ROUNDING_TOL = 1e-15
+"""Body quaternions even in the exact comparison: they are computed from the source's rotation matrices (a
+square root and divisions), whose last bit varies between NumPy builds (1 ulp seen, 2.2e-16)."""
 _FLOAT32_DEG_TOL = 1e-4
 """UsdPhysics limits are float32 degrees: 92 deg * 2^-24 ~ 6e-6 deg."""
 _FLOAT32_TOL = 1e-6
@@ -67,7 +70,8 @@ def assert_spec_equal(actual: MusculoskeletonSpec, expected: MusculoskeletonSpec
         if field.name == "body_xform":
             np.testing.assert_allclose(a[:, :3], e[:, :3], rtol=0, atol=pos_tol, err_msg="body position")
             q = a[:, 3:] if exact else _quat_sign_aligned(a[:, 3:], e[:, 3:])
-            np.testing.assert_allclose(q, e[:, 3:], rtol=0, atol=pos_tol, err_msg="body quaternion")
+            np.testing.assert_allclose(q, e[:, 3:], rtol=0, atol=_QUAT_ROUNDING_TOL if exact else pos_tol,
+                                       err_msg="body quaternion")
         elif field.name == "joint_position":
             np.testing.assert_allclose(a, e, rtol=0, atol=pos_tol, err_msg=field.name)
         elif field.name == "waypoint_position":

@@ -65,10 +65,13 @@ def test_cpu_reproduces_the_reference_rollout(spec):
     assert np.isfinite(rollout["body_q"]).all()
     # The network really drives the muscles.
     assert rollout["activation"].mean() > 0.01
-    diff = compare_rollouts(rollout, dict(np.load(REFERENCE)))
+    reference = dict(np.load(REFERENCE))
+    diff = compare_rollouts(rollout, reference)
     assert diff["root_trajectory"] < 1e-4, diff
     assert diff["body_q"] < 1e-4, diff
-    assert diff["tension"] < 1e-2, diff
+    # float32 tensions up to 1.4 kN after 48 substeps: other torch/NumPy builds move them by about 1e-5 of
+    # that (0.018 N seen), a change of physics by far more.
+    assert diff["tension"] < 1e-4 * np.abs(reference["tension"]).max(), diff
 
 
 def test_muscle_regression_realises_the_desired_torque(spec):
