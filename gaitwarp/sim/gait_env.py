@@ -2,7 +2,8 @@
 
 Per control step (30 Hz): the policy's action sets residual PD targets (x 0.04 rad) on top of the
 reference cycle at each agent's phase, plus a phase-speed term (x 0.001 per control step); then 16
-physics substeps at 480 Hz run the muscle network (PD desired torque -> activations), the muscles and the
+physics substeps at 480 Hz run the muscle network (PD desired torque -> activations), the muscles, the
+virtual assistance on the pelvis where training asks for it (:mod:`gaitwarp.kernels.assistance`) and the
 solver (one CUDA graph on the GPU). Observations, rewards and terminations are torch tensors on the
 simulation's device. Episodes end on a fall (pelvis or head too low, a diverged agent) or after
 ``horizon`` control steps (a time-out). Ended agents restart on the reference cycle at a random phase
