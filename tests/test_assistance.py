@@ -73,7 +73,7 @@ def test_assistance_keeps_walking_agents_up_and_spares_the_unassisted(spec, refe
     payload = load_checkpoint(str(REPO / "assets" / "policy" / "policy.pt"), map_location="cpu")
     layout = ConditionLayout.from_spec(spec)
     # Agents 0 and 2 unassisted, 1 and 3 assisted; the shipped muscle network, zero residuals, tuned balance
-    # feedback: from these phases the unassisted agents fall within 1.6 s (reports/policy_training.md, Session 9).
+    # feedback: without help such agents stay up 1.6 s on average (reports/policy_training.md, Session 9).
     env = GaitEnv(spec, 4, reference, load_muscle_network(payload, "cpu"), ConditionSampler(layout), device="cpu",
                   config=GaitEnvConfig(balance_feedback=1.0, residual_scale=0.1, action_clip=5.0, unassisted_every=2,
                                        recondition_interval=10 ** 9, horizon=10 ** 9),

@@ -122,8 +122,6 @@ class GaitEnv(VecEnv):
         self.generator = torch.Generator(device=self.generator_device).manual_seed(seed)
         self.curriculum_level = curriculum_level
         """Anatomy curriculum in [0, 1] for newly sampled conditions (the trainer raises it)."""
-        self.assistance_level = assistance_level
-        """Virtual assistance in [0, 1] on the assisted agents' pelvises (the trainer lowers it)."""
         if conditions is None:
             conditions = sampler.sample(num_envs, self.generator, level=self.curriculum_level)
         self.msm = build_model(spec, num_envs, device=device, conditions=conditions)
@@ -176,6 +174,7 @@ class GaitEnv(VecEnv):
         self._assisted_count = self.assisted.sum().float().clamp(min=1.0)
         self._assistance = {name: wp.zeros(num_envs, dtype=dtype, device=self.sim.device) for name, dtype in
                             (("up", wp.vec3), ("height", float), ("velocity", wp.vec3), ("level", float))}
+        self.assistance_level = assistance_level
         self._graph = None
         self._cycle_spread = None
         self.muscle_tuple_sink = None
@@ -287,11 +286,20 @@ class GaitEnv(VecEnv):
             sim.state.body_q, sim.state.body_qd, self.msm.model.body_mass, a["up"], a["height"], a["velocity"],
             a["level"]], outputs=[sim.state.body_f])
 
+    @property
+    def assistance_level(self) -> float:
+        """Virtual assistance in [0, 1] on the assisted agents' pelvises (the trainer lowers it)."""
+        return self._assistance_level
+
+    @assistance_level.setter
+    def assistance_level(self, level: float) -> None:
+        # Written once per change (the trainer's, once an iteration), not once a control step.
+        self._assistance_level = float(level)
+        wp.to_torch(self._assistance["level"]).copy_(self.assisted * self._assistance_level)
+
     def _set_assistance(self, reference_q: torch.Tensor) -> None:
         """The assistance's targets for this control step from the reference pose [A, coords] at the phase:
         its pelvis height, its pelvis up axis turned into the agent's heading, the requested speed along it."""
-        level = wp.to_torch(self._assistance["level"])
-        level.copy_(self.assisted * self.assistance_level)
         if self.assistance_level == 0.0:
             return
         pelvis = self.sim.torch("body_q")[:, 0, 3:7]
@@ -454,7 +462,7 @@ def policy_environment(policy_path: str, spec: MusculoskeletonSpec, reference: R
     env = GaitEnv(spec, conditions.agent_count, reference, load_muscle_network(payload, torch_device), sampler,
                   device=device, config=GaitEnvConfig(**config), seed=seed, conditions=conditions,
                   curriculum_level=float(payload.get("curriculum_level", 1.0)),
-                  assistance_level=float(payload.get("assistance_level", 0.0)) if as_trained else 0.0)
+                  assistance_level=payload.get("assistance_level", 0.0) if as_trained else 0.0)
     return env, load_policy(payload, policy_path, env.num_obs, env.num_actions, torch_device)
 
 
