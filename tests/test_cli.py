@@ -11,6 +11,16 @@ from pxr import Usd, UsdSkel
 from gaitwarp import cli
 
 
+def _script(name: str):
+    """scripts/<name>.py loaded as a module (the scripts are not a package)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(name, cli.REPO / "scripts" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
 def test_help_lists_every_subcommand(capsys):
     with pytest.raises(SystemExit) as e:
         cli.main(["--help"])
@@ -174,11 +184,7 @@ def test_train_then_evaluate_from_the_command_line(tmp_path, capsys):
 
 def test_diagnose_policy_compares_the_shipped_policy_with_zero_residuals(capsys):
     """scripts/diagnose_policy.py on the shipped policy: times upright within the run, actions measured."""
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("diagnose_policy", cli.REPO / "scripts" / "diagnose_policy.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    module = _script("diagnose_policy")
     module.main(["--policy", str(cli.SHIPPED_POLICY), "--device", "cpu", "--agents", "2", "--seconds", "0.2",
                  "--balance-feedback", "1"])
     out = capsys.readouterr().out
@@ -199,11 +205,7 @@ def test_diagnose_policy_compares_the_shipped_policy_with_zero_residuals(capsys)
 def test_fall_directions_reads_the_head_offset_of_fallen_agents():
     """Forward / backward / sideways by the larger horizontal component of the head's offset; the upright are
     counted apart whatever their offset."""
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("diagnose_policy", cli.REPO / "scripts" / "diagnose_policy.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    module = _script("diagnose_policy")
     offset = torch.tensor([[0.1, 0.9, 0.8], [0.2, 0.5, -0.6], [-0.7, 0.4, 0.3], [0.6, 0.4, -0.2], [0.0, 1.6, 0.9]])
     fell = torch.tensor([True, True, True, True, False])
     assert module.fall_directions(offset, fell) == {"forward": 1, "backward": 1, "sideways": 2, "upright": 1}
@@ -211,13 +213,10 @@ def test_fall_directions_reads_the_head_offset_of_fallen_agents():
 
 def test_resume_reads_env_options_newer_than_the_checkpoint_as_defaults():
     import dataclasses
-    import importlib.util
 
     from gaitwarp.sim.gait_env import GaitEnvConfig
 
-    spec = importlib.util.spec_from_file_location("train_policy", cli.REPO / "scripts" / "train_policy.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    module = _script("train_policy")
     options = module._EnvOptions(GaitEnvConfig())
     older = {k: v for k, v in dataclasses.asdict(GaitEnvConfig()).items() if k != "balance_feedback"}
     options.load_state_dict(older)  # a checkpoint written before the option existed
@@ -226,12 +225,9 @@ def test_resume_reads_env_options_newer_than_the_checkpoint_as_defaults():
 
 
 def test_gated_curriculum_widens_only_in_iterations_with_few_falls():
-    import importlib.util
     import types
 
-    spec = importlib.util.spec_from_file_location("train_policy", cli.REPO / "scripts" / "train_policy.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    module = _script("train_policy")
     env = types.SimpleNamespace(curriculum_level=0.0, assistance_level=0.0)
     gated, log = module._Curriculum(env, 4, gate=0.2, assistance_iterations=2), {}
     for falls in (0.5, 0.1, 0.3, 0.1, 0.1, 0.1, 0.1, 0.1):
@@ -255,12 +251,9 @@ def test_gated_curriculum_widens_only_in_iterations_with_few_falls():
 
 
 def test_assistance_goes_before_the_anatomies_widen_gated_by_the_assisted_falls():
-    import importlib.util
     import types
 
-    spec = importlib.util.spec_from_file_location("train_policy", cli.REPO / "scripts" / "train_policy.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    module = _script("train_policy")
     env = types.SimpleNamespace(curriculum_level=0.0, assistance_level=1.0)
     curriculum = module._Curriculum(env, 4, gate=0.2, assistance_iterations=2)
     levels = []
