@@ -11,6 +11,16 @@ REPO = pathlib.Path(__file__).resolve().parents[1]
 SHARED_MODEL = REPO.parent / "shared" / "model"
 
 
+def load_script(name: str):
+    """scripts/<name>.py loaded as a module (the scripts are not a package)."""
+    import importlib.util
+
+    module_spec = importlib.util.spec_from_file_location(name, REPO / "scripts" / f"{name}.py")
+    module = importlib.util.module_from_spec(module_spec)
+    module_spec.loader.exec_module(module)
+    return module
+
+
 @pytest.fixture(scope="session")
 def spec():
     from gaitwarp.sim.usd_asset import load_usd_asset

@@ -8,6 +8,8 @@ import torch
 from gaitwarp.sim.balance import GAIN_NAMES, MAX_OFFSET, BalanceFeedback
 from gaitwarp.sim.reference_motion import ReferenceMotion, coordinate_layout
 
+from .conftest import load_script
+
 
 @pytest.fixture(scope="module")
 def reference(spec):
@@ -133,23 +135,12 @@ def test_offsets_do_not_depend_on_the_heading(spec, reference, feedback):
                                feedback.offsets(q, qd, mass, phase, torch.tensor([1.2]), gains), atol=1e-5, rtol=0)
 
 
-def _tune_balance_script():
-    import importlib.util
-    import pathlib
-
-    path = pathlib.Path(__file__).resolve().parents[1] / "scripts" / "tune_balance.py"
-    spec = importlib.util.spec_from_file_location("tune_balance", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 def test_tuned_gains_keep_the_muscle_driven_model_up_longer(spec, reference):
     """With the shipped muscle network and zero residuals, from phases the search did not use."""
     from gaitwarp.sim.balance import TUNED_GAINS
     from gaitwarp.sim.conditions import ConditionLayout
 
-    script = _tune_balance_script()
+    script = load_script("tune_balance")
     phase = torch.tensor([0.1, 0.35, 0.6, 0.85]).repeat(2)
     gains = torch.cat([torch.zeros(4, len(GAIN_NAMES)), torch.tensor(TUNED_GAINS).repeat(4, 1)])
     upright = script.upright_muscles(script.os.path.join(script.REPO, "assets", "policy", "policy.pt"), spec, reference,
@@ -163,7 +154,7 @@ def test_tune_balance_writes_its_report(tmp_path):
     import json
 
     out = tmp_path / "balance.json"
-    _tune_balance_script().main(["--controller", "ideal-pd", "--generations", "1", "--population", "2", "--phases", "1",
+    load_script("tune_balance").main(["--controller", "ideal-pd", "--generations", "1", "--population", "2", "--phases", "1",
                                  "--seconds", "0.2", "--check-agents", "2", "--out", str(out)])
     report = json.loads(out.read_text())
     assert list(report["gains"]) == list(GAIN_NAMES) and len(report["history"]) == 1

@@ -10,15 +10,7 @@ from pxr import Usd, UsdSkel
 
 from gaitwarp import cli
 
-
-def _script(name: str):
-    """scripts/<name>.py loaded as a module (the scripts are not a package)."""
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location(name, cli.REPO / "scripts" / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+from .conftest import load_script
 
 
 def test_help_lists_every_subcommand(capsys):
@@ -184,7 +176,7 @@ def test_train_then_evaluate_from_the_command_line(tmp_path, capsys):
 
 def test_diagnose_policy_compares_the_shipped_policy_with_zero_residuals(capsys):
     """scripts/diagnose_policy.py on the shipped policy: times upright within the run, actions measured."""
-    module = _script("diagnose_policy")
+    module = load_script("diagnose_policy")
     module.main(["--policy", str(cli.SHIPPED_POLICY), "--device", "cpu", "--agents", "2", "--seconds", "0.2",
                  "--balance-feedback", "1"])
     out = capsys.readouterr().out
@@ -205,7 +197,7 @@ def test_diagnose_policy_compares_the_shipped_policy_with_zero_residuals(capsys)
 def test_fall_directions_reads_the_head_offset_of_fallen_agents():
     """Forward / backward / sideways by the larger horizontal component of the head's offset; the upright are
     counted apart whatever their offset."""
-    module = _script("diagnose_policy")
+    module = load_script("diagnose_policy")
     offset = torch.tensor([[0.1, 0.9, 0.8], [0.2, 0.5, -0.6], [-0.7, 0.4, 0.3], [0.6, 0.4, -0.2], [0.0, 1.6, 0.9]])
     fell = torch.tensor([True, True, True, True, False])
     assert module.fall_directions(offset, fell) == {"forward": 1, "backward": 1, "sideways": 2, "upright": 1}
@@ -216,7 +208,7 @@ def test_resume_reads_env_options_newer_than_the_checkpoint_as_defaults():
 
     from gaitwarp.sim.gait_env import GaitEnvConfig
 
-    module = _script("train_policy")
+    module = load_script("train_policy")
     options = module._EnvOptions(GaitEnvConfig())
     older = {k: v for k, v in dataclasses.asdict(GaitEnvConfig()).items() if k != "balance_feedback"}
     options.load_state_dict(older)  # a checkpoint written before the option existed
@@ -227,7 +219,7 @@ def test_resume_reads_env_options_newer_than_the_checkpoint_as_defaults():
 def test_gated_curriculum_widens_only_in_iterations_with_few_falls():
     import types
 
-    module = _script("train_policy")
+    module = load_script("train_policy")
     env = types.SimpleNamespace(curriculum_level=0.0, assistance_level=0.0)
     gated, log = module._Curriculum(env, 4, gate=0.2, assistance_iterations=2), {}
     for falls in (0.5, 0.1, 0.3, 0.1, 0.1, 0.1, 0.1, 0.1):
@@ -253,7 +245,7 @@ def test_gated_curriculum_widens_only_in_iterations_with_few_falls():
 def test_assistance_goes_before_the_anatomies_widen_gated_by_the_assisted_falls():
     import types
 
-    module = _script("train_policy")
+    module = load_script("train_policy")
     env = types.SimpleNamespace(curriculum_level=0.0, assistance_level=1.0)
     curriculum = module._Curriculum(env, 4, gate=0.2, assistance_iterations=2)
     levels = []

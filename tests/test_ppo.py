@@ -4,7 +4,6 @@ import csv
 import dataclasses
 import math
 import os
-import pathlib
 import random
 
 import numpy as np
@@ -27,6 +26,8 @@ from gaitwarp.learn.ppo import (
     gaussian_kl,
     gaussian_log_prob,
 )
+
+from .conftest import load_script
 
 _TOLERANCE = 1e-6
 
@@ -503,8 +504,6 @@ def test_policy_export_is_small_and_reloads_policy_value_and_muscles(tmp_path):
 def test_muscle_network_swap_keeps_the_policy_and_takes_the_donors_network(tmp_path):
     """scripts/swap_muscle_network.py: the policy, value, options and iteration of one export, the muscle
     network of another, bit for bit; a network of another shape is refused by name."""
-    import importlib.util
-
     from gaitwarp.learn.muscle_net import MuscleCoordinationNetwork
     from gaitwarp.learn.policy_io import save_policy
 
@@ -518,10 +517,7 @@ def test_muscle_network_swap_keeps_the_policy_and_takes_the_donors_network(tmp_p
     save_policy(paths["donor"], ac, config, MuscleCoordinationNetwork(12, 6, hidden=(8,)), num_obs, num_actions,
                 iteration=388)
     save_policy(paths["other"], ac, config, MuscleCoordinationNetwork(12, 6, hidden=(16,)), num_obs, num_actions)
-    spec = importlib.util.spec_from_file_location("swap", pathlib.Path(__file__).parents[1] / "scripts" /
-                                                  "swap_muscle_network.py")
-    script = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(script)
+    script = load_script("swap_muscle_network")
     script.main(["--policy", paths["policy"], "--muscles-from", paths["donor"], "--out", paths["out"]])
     out, policy, donor = (load_checkpoint(paths[n]) for n in ("out", "policy", "donor"))
     for k, v in donor["muscle_network"].items():
