@@ -8,8 +8,10 @@ Rolls out the deterministic policy for
   full      anatomies sampled uniformly over the full condition range, stride and cadence too
 for ``--seconds`` of simulated time each, and writes ``reports/policy_eval.json`` (fall rates, mean time
 to the first fall with agents that never fall counted at ``--seconds``, relative speed error of the agents
-that did not fall, fraction of the healthy gait cycle inside the normative band of Schwartz et al. 2008
-for the sagittal hip, knee and ankle angles while upright) and ``reports/policy_joint_angles.png``.
+that did not fall, relative stride-length and cycle-duration (cadence) errors of the strides the healthy
+agents completed before their first fall (:mod:`gaitwarp.gait.strides`), per grid cell and overall, fraction
+of the healthy gait cycle inside the normative band of Schwartz et al. 2008 for the sagittal hip, knee and
+ankle angles while upright) and ``reports/policy_joint_angles.png``.
 """
 
 from __future__ import annotations
@@ -28,10 +30,11 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
 
 from gaitwarp.gait.angles import SAGITTAL, band_fraction, phase_binned_angles, plot_sagittal  # noqa: E402
+from gaitwarp.gait.strides import measure_strides  # noqa: E402
 from gaitwarp.learn.ppo import ActorCritic  # noqa: E402
 from gaitwarp.learn.samplers import ConditionSampler  # noqa: E402
 from gaitwarp.sim.conditions import ConditionLayout, Conditions  # noqa: E402
-from gaitwarp.sim.gait_env import GaitEnv, policy_environment, steps_to_first_fall  # noqa: E402
+from gaitwarp.sim.gait_env import FOOT_BODIES, GaitEnv, policy_environment, steps_to_first_fall  # noqa: E402
 from gaitwarp.sim.reference_motion import ReferenceMotion  # noqa: E402
 from gaitwarp.sim.usd_asset import load_usd_asset  # noqa: E402
 
@@ -41,12 +44,14 @@ GRID = (0.75, 1.0, 1.25)
 def rollout(env: GaitEnv, policy: ActorCritic, seconds: float):
     """Runs every agent for ``seconds``; returns fallen [A], time to the first fall [s] (``seconds`` if none)
     [A], forward speed [A] until then, the mean muscle activation over the agents' upright steps, and per
-    control step the phases [A], joint_q [A, 57] and which agents have not fallen yet [A]."""
+    control step the phases [A], joint_q [A, 57], which agents have not fallen yet [A] and the body poses
+    the strides are measured from: pelvis [A, 7] and heels ``left`` / ``right`` [A, 3]."""
     steps = int(round(seconds / env.control_dt))
     obs = env.reset()
     start = env.sim.torch("body_q")[:, 0, 2].clone()
     forward = start.clone()
-    phases, joint_q, upright = [], [], []
+    phases, joint_q, upright, pelvis, heels = [], [], [], [], {"left": [], "right": []}
+    heel_body = {side: env.spec.body_index(name) for side, name in zip(("right", "left"), FOOT_BODIES)}
     activation_sum = torch.zeros((), device=env.device)
     upright_steps = torch.zeros((), device=env.device)
 
@@ -56,6 +61,10 @@ def rollout(env: GaitEnv, policy: ActorCritic, seconds: float):
         # Copies: on the CPU, .cpu().numpy() would alias the live mask and the simulator's buffer.
         upright.append(up.cpu().numpy().copy())
         joint_q.append(env.sim.torch("joint_q").cpu().numpy().copy())
+        body_q = env.sim.torch("body_q")
+        pelvis.append(body_q[:, 0].cpu().numpy().copy())
+        for side, body in heel_body.items():
+            heels[side].append(body_q[:, body, :3].cpu().numpy().copy())
         activation_sum.add_((env.sim.torch("activation").mean(1) * up).sum())
         upright_steps.add_(up.sum())
         return not bool(up.any())  # once every agent has fallen, later steps change nothing reported
@@ -64,7 +73,39 @@ def rollout(env: GaitEnv, policy: ActorCritic, seconds: float):
     fallen = (count < steps).cpu().numpy()
     time_to_fall = np.where(fallen, (count.cpu().numpy() + 1) * env.control_dt, seconds)
     mean_activation = float(activation_sum / upright_steps.clamp(min=1))
-    return fallen, time_to_fall, ((forward - start) / seconds).cpu().numpy(), mean_activation, phases, joint_q, upright
+    poses = np.stack(pelvis, 1), {side: np.stack(v, 1) for side, v in heels.items()}
+    return (fallen, time_to_fall, ((forward - start) / seconds).cpu().numpy(), mean_activation, phases, joint_q,
+            upright, poses)
+
+
+def stride_errors(env: GaitEnv, reference: ReferenceMotion, upright: list[np.ndarray], poses, grid: torch.Tensor):
+    """Strides each agent completed before its first fall against its request: the relative errors of stride
+    length and cycle duration (mean over an agent's strides, then over the agents with one), and per grid
+    cell (stride, cadence) the achieved ratios (length / requested, requested duration / duration)."""
+    pelvis, heels = poses
+    stride, cadence, global_scale, leg = (x.cpu().numpy() for x in env._gait_scales())
+    length_wanted = reference.stride_length * stride * global_scale * leg
+    duration_wanted = reference.cycle_duration_ref / cadence
+    up = np.stack(upright, 1)  # [A, steps]
+    length_ratio, cadence_ratio = [], []
+    for a in range(env.num_envs):
+        frames = int(np.argmin(up[a])) if not up[a].all() else up.shape[1]
+        strides = measure_strides(pelvis[a, :frames], {s: h[a, :frames] for s, h in heels.items()}, 1.0 / env.control_dt)
+        length_ratio.append(strides.length / length_wanted[a])
+        cadence_ratio.append(duration_wanted[a] / strides.duration)
+    measured = [a for a in range(env.num_envs) if len(length_ratio[a])]
+
+    def mean_error(ratios):
+        return float(np.mean([np.mean(np.abs(ratios[a] - 1.0)) for a in measured])) if measured else None
+
+    cells = []
+    for s, c in sorted({tuple(row) for row in grid.cpu().numpy().round(3).tolist()}):
+        members = [a for a in measured if abs(stride[a] - s) < 1e-3 and abs(cadence[a] - c) < 1e-3]
+        cells.append({"stride": s, "cadence": c, "strides": int(sum(len(length_ratio[a]) for a in members)),
+                      "stride_ratio": float(np.mean(np.concatenate([length_ratio[a] for a in members]))) if members else None,
+                      "cadence_ratio": float(np.mean(np.concatenate([cadence_ratio[a] for a in members]))) if members else None})
+    return {"stride_rel_error": mean_error(length_ratio), "cadence_rel_error": mean_error(cadence_ratio),
+            "agents_with_strides": len(measured), "strides": int(sum(len(r) for r in length_ratio)), "grid": cells}
 
 
 def main(argv=None):
@@ -90,11 +131,12 @@ def main(argv=None):
     sampler = ConditionSampler(layout, device=torch_device)
 
     env, policy = policy_environment(args.policy, spec, reference, healthy, sampler, device=device.alias)
-    fallen_h, fall_time_h, speed_h, activation_h, phases, joint_q, upright = rollout(env, policy, args.seconds)
+    fallen_h, fall_time_h, speed_h, activation_h, phases, joint_q, upright, poses = rollout(env, policy, args.seconds)
+    strides = stride_errors(env, reference, upright, poses, grid)
     target_h = env.target_speed().cpu().numpy()
     full = sampler.sample(count, torch.Generator(device=torch_device).manual_seed(7), level=1.0)
     env_full, _ = policy_environment(args.policy, spec, reference, full, sampler, device=device.alias)
-    fallen_f, fall_time_f, _, _, _, _, _ = rollout(env_full, policy, args.seconds)
+    fallen_f, fall_time_f = rollout(env_full, policy, args.seconds)[:2]
 
     # Joint angles of the healthy gait (stride = cadence = 1) up to each agent's first fall (a fallen agent
     # restarts), binned by phase into 51 points; a point no upright sample reached is NaN: outside the band.
@@ -116,7 +158,9 @@ def main(argv=None):
         "healthy_fall_rate": float(fallen_h.mean()), "full_range_fall_rate": float(fallen_f.mean()),
         "healthy_mean_time_to_fall_s": float(fall_time_h.mean()),
         "full_range_mean_time_to_fall_s": float(fall_time_f.mean()),
-        "speed_rel_error": speed_error, "normative_band_fraction": fractions,
+        "speed_rel_error": speed_error, "stride_rel_error": strides["stride_rel_error"],
+        "cadence_rel_error": strides["cadence_rel_error"], "strides_before_first_fall": strides,
+        "normative_band_fraction": fractions,
         "healthy_joint_angles_deg": report_angles,
         "mean_activation": activation_h,  # healthy agents, over their steps before the first fall
     }

@@ -1,0 +1,64 @@
+"""Stride length and cycle duration of a simulated walk, from its body poses: what the policy evaluation
+measures against the stride and cadence it asked for.
+
+Heel strikes follow Zeni et al. (2008) as for real trials (:func:`gaitwarp.gait.detect_gait_events`): a
+maximum of the heel's (the talus body origin's) forward position relative to the pelvis. "Forward" is the
+pelvis's heading at each frame, not a world axis, so a body that turns is still measured. A stride is the
+pelvis's horizontal travel between two successive strikes of one foot, its duration their interval; the
+strides of both feet are pooled.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from ..sim.rotations import quat_rotate
+from .representation import SIDES, _peaks
+
+
+@dataclasses.dataclass
+class Strides:
+    """The strides of one walk (both feet pooled, in the order of their end)."""
+
+    heel_strike: dict[str, np.ndarray]
+    """``left`` / ``right`` -> heel strike times [s from the first frame], ascending."""
+    length: np.ndarray
+    """Horizontal pelvis travel of each stride [m], [K]."""
+    duration: np.ndarray
+    """Duration of each stride (a gait cycle) [s], [K]."""
+
+
+def measure_strides(pelvis_q: np.ndarray, heel_position: dict[str, np.ndarray], frame_rate: float, *,
+                    min_interval: float = 0.5, min_prominence: float = 0.1) -> Strides:
+    """Heel strikes and strides of a walk (module docstring).
+
+    Args:
+        pelvis_q: Pelvis pose per frame, position [m] and quaternion (x, y, z, w), world (+y up), [F, 7].
+        heel_position: ``left`` / ``right`` -> that heel's world position per frame [m], [F, 3].
+        frame_rate: Frames per second [Hz].
+        min_interval: Least time between two strikes of one foot [s].
+        min_prominence: Least forward swing of a heel around its strike [m].
+    """
+    pelvis_q = np.asarray(pelvis_q, dtype=np.float64)
+    if pelvis_q.ndim != 2 or pelvis_q.shape[1] != 7:
+        raise ValueError(f"pelvis_q must be [frames, 7] (position, quaternion x y z w), got {pelvis_q.shape}")
+    forward = quat_rotate(pelvis_q[:, 3:7], np.array([0.0, 0.0, 1.0]))
+    forward[:, 1] = 0.0
+    forward /= np.maximum(np.linalg.norm(forward, axis=1, keepdims=True), 1e-9)
+    times = np.arange(pelvis_q.shape[0]) / frame_rate
+    strikes, lengths, durations, ends = {}, [], [], []
+    for side in SIDES:
+        heel = np.asarray(heel_position[side], dtype=np.float64)
+        if heel.shape != (pelvis_q.shape[0], 3):
+            raise ValueError(f"heel_position[{side!r}] must be [{pelvis_q.shape[0]}, 3], got {heel.shape}")
+        ahead = ((heel - pelvis_q[:, :3]) * forward).sum(1)
+        strikes[side] = _peaks(ahead, frame_rate, min_interval=min_interval, min_prominence=min_prominence)
+        at = np.stack([np.interp(strikes[side], times, pelvis_q[:, k]) for k in (0, 2)], axis=1)
+        lengths.append(np.linalg.norm(np.diff(at, axis=0), axis=1))
+        durations.append(np.diff(strikes[side]))
+        ends.append(strikes[side][1:])
+    order = np.argsort(np.concatenate(ends), kind="stable")
+    return Strides(heel_strike=strikes, length=np.concatenate(lengths)[order],
+                   duration=np.concatenate(durations)[order])
