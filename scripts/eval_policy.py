@@ -90,7 +90,8 @@ def stride_errors(env: GaitEnv, reference: ReferenceMotion, upright: list[np.nda
     length_ratio, cadence_ratio = [], []
     for a in range(env.num_envs):
         frames = int(np.argmin(up[a])) if not up[a].all() else up.shape[1]
-        strides = measure_strides(pelvis[a, :frames], {s: h[a, :frames] for s, h in heels.items()}, 1.0 / env.control_dt)
+        strides = measure_strides(pelvis[a, :frames], {s: h[a, :frames] for s, h in heels.items()},
+                                  1.0 / env.control_dt)
         length_ratio.append(strides.length / length_wanted[a])
         cadence_ratio.append(duration_wanted[a] / strides.duration)
     measured = [a for a in range(env.num_envs) if len(length_ratio[a])]
@@ -98,12 +99,15 @@ def stride_errors(env: GaitEnv, reference: ReferenceMotion, upright: list[np.nda
     def mean_error(ratios):
         return float(np.mean([np.mean(np.abs(ratios[a] - 1.0)) for a in measured])) if measured else None
 
+    def cell_mean(ratios, members):
+        return float(np.mean(np.concatenate([ratios[a] for a in members]))) if members else None
+
     cells = []
     for s, c in sorted({tuple(row) for row in grid.cpu().numpy().round(3).tolist()}):
         members = [a for a in measured if abs(stride[a] - s) < 1e-3 and abs(cadence[a] - c) < 1e-3]
         cells.append({"stride": s, "cadence": c, "strides": int(sum(len(length_ratio[a]) for a in members)),
-                      "stride_ratio": float(np.mean(np.concatenate([length_ratio[a] for a in members]))) if members else None,
-                      "cadence_ratio": float(np.mean(np.concatenate([cadence_ratio[a] for a in members]))) if members else None})
+                      "stride_ratio": cell_mean(length_ratio, members),
+                      "cadence_ratio": cell_mean(cadence_ratio, members)})
     return {"stride_rel_error": mean_error(length_ratio), "cadence_rel_error": mean_error(cadence_ratio),
             "agents_with_strides": len(measured), "strides": int(sum(len(r) for r in length_ratio)), "grid": cells}
 

@@ -29,7 +29,8 @@ def _played_back(spec, reference, stride, cadence, seconds=4.0, yaw=0.0):
     _, origin = body_transforms(spec, q)
     turn = np.array([0.0, math.sin(yaw / 2), 0.0, math.cos(yaw / 2)])
     pelvis = np.concatenate([quat_rotate(turn, q[:, :3]), quat_mul(np.broadcast_to(turn, (len(q), 4)), q[:, 3:7])], 1)
-    heels = {side: quat_rotate(turn, origin[:, spec.body_index("Talus" + s)]) for side, s in (("left", "L"), ("right", "R"))}
+    heels = {side: quat_rotate(turn, origin[:, spec.body_index("Talus" + s)])
+             for side, s in (("left", "L"), ("right", "R"))}
     return pelvis, heels
 
 
@@ -56,11 +57,14 @@ def test_a_turned_walk_measures_the_same(spec, reference):
     np.testing.assert_allclose(turned.length, straight.length, rtol=1e-6)
 
 
-def test_standing_still_has_no_strides(spec, reference):
+@pytest.mark.parametrize("frames", [0, 1, 120])
+def test_standing_still_or_falling_at_once_has_no_strides(spec, reference, frames):
+    """A body that stands (120 frames of one pose) or falls within its first control step (0 or 1 frames)."""
     pelvis, heels = _played_back(spec, reference, 1.0, 1.0)
-    still = measure_strides(np.repeat(pelvis[:1], len(pelvis), 0), {k: np.repeat(v[:1], len(v), 0) for k, v in heels.items()},
-                            RATE)
-    assert len(still.length) == 0 and all(len(v) == 0 for v in still.heel_strike.values())
+    still = measure_strides(np.repeat(pelvis[:1], frames, 0),
+                            {k: np.repeat(v[:1], frames, 0) for k, v in heels.items()}, RATE)
+    assert still.length.shape == still.duration.shape == (0,)
+    assert all(len(v) == 0 for v in still.heel_strike.values())
 
 
 def test_bad_shapes_name_the_argument(spec, reference):

@@ -55,7 +55,9 @@ def measure_strides(pelvis_q: np.ndarray, heel_position: dict[str, np.ndarray], 
             raise ValueError(f"heel_position[{side!r}] must be [{pelvis_q.shape[0]}, 3], got {heel.shape}")
         ahead = ((heel - pelvis_q[:, :3]) * forward).sum(1)
         strikes[side] = _peaks(ahead, frame_rate, min_interval=min_interval, min_prominence=min_prominence)
-        at = np.stack([np.interp(strikes[side], times, pelvis_q[:, k]) for k in (0, 2)], axis=1)
+        at = np.zeros((0, 2))  # pelvis (x, z) at each strike; np.interp cannot read a walk of no frames
+        if len(strikes[side]):
+            at = np.stack([np.interp(strikes[side], times, pelvis_q[:, k]) for k in (0, 2)], axis=1)
         lengths.append(np.linalg.norm(np.diff(at, axis=0), axis=1))
         durations.append(np.diff(strikes[side]))
         ends.append(strikes[side][1:])
