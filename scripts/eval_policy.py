@@ -44,13 +44,13 @@ GRID = (0.75, 1.0, 1.25)
 def rollout(env: GaitEnv, policy: ActorCritic, seconds: float):
     """Runs every agent for ``seconds``; returns fallen [A], time to the first fall [s] (``seconds`` if none)
     [A], forward speed [A] until then, the mean muscle activation over the agents' upright steps, and per
-    control step the phases [A], joint_q [A, 57], which agents have not fallen yet [A] and the body poses
-    the strides are measured from: pelvis [A, 7] and heels ``left`` / ``right`` [A, 3]."""
+    control step the phases [A], joint_q [A, 57] (its first 7, the root's, are the pelvis pose), which agents
+    have not fallen yet [A] and the heel positions ``left`` / ``right`` [A, 3]."""
     steps = int(round(seconds / env.control_dt))
     obs = env.reset()
     start = env.sim.torch("body_q")[:, 0, 2].clone()
     forward = start.clone()
-    phases, joint_q, upright, pelvis, heels = [], [], [], [], {"left": [], "right": []}
+    phases, joint_q, upright, heels = [], [], [], {"left": [], "right": []}
     heel_body = {side: env.spec.body_index(name) for side, name in zip(("right", "left"), FOOT_BODIES)}
     activation_sum = torch.zeros((), device=env.device)
     upright_steps = torch.zeros((), device=env.device)
@@ -61,10 +61,8 @@ def rollout(env: GaitEnv, policy: ActorCritic, seconds: float):
         # Copies: on the CPU, .cpu().numpy() would alias the live mask and the simulator's buffer.
         upright.append(up.cpu().numpy().copy())
         joint_q.append(env.sim.torch("joint_q").cpu().numpy().copy())
-        body_q = env.sim.torch("body_q")
-        pelvis.append(body_q[:, 0].cpu().numpy().copy())
         for side, body in heel_body.items():
-            heels[side].append(body_q[:, body, :3].cpu().numpy().copy())
+            heels[side].append(env.sim.torch("body_q")[:, body, :3].cpu().numpy().copy())
         activation_sum.add_((env.sim.torch("activation").mean(1) * up).sum())
         upright_steps.add_(up.sum())
         return not bool(up.any())  # once every agent has fallen, later steps change nothing reported
@@ -73,23 +71,23 @@ def rollout(env: GaitEnv, policy: ActorCritic, seconds: float):
     fallen = (count < steps).cpu().numpy()
     time_to_fall = np.where(fallen, (count.cpu().numpy() + 1) * env.control_dt, seconds)
     mean_activation = float(activation_sum / upright_steps.clamp(min=1))
-    poses = np.stack(pelvis, 1), {side: np.stack(v, 1) for side, v in heels.items()}
     return (fallen, time_to_fall, ((forward - start) / seconds).cpu().numpy(), mean_activation, phases, joint_q,
-            upright, poses)
+            upright, {side: np.stack(v, 1) for side, v in heels.items()})
 
 
-def stride_errors(env: GaitEnv, reference: ReferenceMotion, upright: list[np.ndarray], poses, grid: torch.Tensor):
+def stride_errors(env: GaitEnv, reference: ReferenceMotion, joint_q: list[np.ndarray], upright: list[np.ndarray],
+                  heels: dict[str, np.ndarray], grid: np.ndarray):
     """Strides each agent completed before its first fall against its request: the relative errors of stride
     length and cycle duration (mean over an agent's strides, then over the agents with one), and per grid
     cell (stride, cadence) the achieved ratios (length / requested, requested duration / duration)."""
-    pelvis, heels = poses
     stride, cadence, global_scale, leg = (x.cpu().numpy() for x in env._gait_scales())
     length_wanted = reference.stride_length * stride * global_scale * leg
-    duration_wanted = reference.cycle_duration_ref / cadence
-    up = np.stack(upright, 1)  # [A, steps]
+    duration_wanted = reference.cycle_duration(cadence)
+    pelvis = np.stack(joint_q, 1)[:, :, :7]  # [A, steps, 7]
+    upright_steps = np.stack(upright, 1).sum(1)  # a prefix of each agent's steps: up until its first fall
     length_ratio, cadence_ratio = [], []
     for a in range(env.num_envs):
-        frames = int(np.argmin(up[a])) if not up[a].all() else up.shape[1]
+        frames = int(upright_steps[a])
         strides = measure_strides(pelvis[a, :frames], {s: h[a, :frames] for s, h in heels.items()},
                                   1.0 / env.control_dt)
         length_ratio.append(strides.length / length_wanted[a])
@@ -103,8 +101,8 @@ def stride_errors(env: GaitEnv, reference: ReferenceMotion, upright: list[np.nda
         return float(np.mean(np.concatenate([ratios[a] for a in members]))) if members else None
 
     cells = []
-    for s, c in sorted({tuple(row) for row in grid.cpu().numpy().round(3).tolist()}):
-        members = [a for a in measured if abs(stride[a] - s) < 1e-3 and abs(cadence[a] - c) < 1e-3]
+    for s, c in ((s, c) for s in GRID for c in GRID):
+        members = [a for a in measured if tuple(grid[a]) == (s, c)]
         cells.append({"stride": s, "cadence": c, "strides": int(sum(len(length_ratio[a]) for a in members)),
                       "stride_ratio": cell_mean(length_ratio, members),
                       "cadence_ratio": cell_mean(cadence_ratio, members)})
@@ -135,8 +133,8 @@ def main(argv=None):
     sampler = ConditionSampler(layout, device=torch_device)
 
     env, policy = policy_environment(args.policy, spec, reference, healthy, sampler, device=device.alias)
-    fallen_h, fall_time_h, speed_h, activation_h, phases, joint_q, upright, poses = rollout(env, policy, args.seconds)
-    strides = stride_errors(env, reference, upright, poses, grid)
+    fallen_h, fall_time_h, speed_h, activation_h, phases, joint_q, upright, heels = rollout(env, policy, args.seconds)
+    strides = stride_errors(env, reference, joint_q, upright, heels, grid.cpu().numpy())
     target_h = env.target_speed().cpu().numpy()
     full = sampler.sample(count, torch.Generator(device=torch_device).manual_seed(7), level=1.0)
     env_full, _ = policy_environment(args.policy, spec, reference, full, sampler, device=device.alias)

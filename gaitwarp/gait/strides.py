@@ -20,7 +20,7 @@ from .representation import SIDES, _peaks
 
 @dataclasses.dataclass
 class Strides:
-    """The strides of one walk (both feet pooled, in the order of their end)."""
+    """The strides of one walk, both feet pooled (the left foot's, then the right's)."""
 
     heel_strike: dict[str, np.ndarray]
     """``left`` / ``right`` -> heel strike times [s from the first frame], ascending."""
@@ -48,7 +48,7 @@ def measure_strides(pelvis_q: np.ndarray, heel_position: dict[str, np.ndarray], 
     forward[:, 1] = 0.0
     forward /= np.maximum(np.linalg.norm(forward, axis=1, keepdims=True), 1e-9)
     times = np.arange(pelvis_q.shape[0]) / frame_rate
-    strikes, lengths, durations, ends = {}, [], [], []
+    strikes, lengths, durations = {}, [], []
     for side in SIDES:
         heel = np.asarray(heel_position[side], dtype=np.float64)
         if heel.shape != (pelvis_q.shape[0], 3):
@@ -60,7 +60,4 @@ def measure_strides(pelvis_q: np.ndarray, heel_position: dict[str, np.ndarray], 
             at = np.stack([np.interp(strikes[side], times, pelvis_q[:, k]) for k in (0, 2)], axis=1)
         lengths.append(np.linalg.norm(np.diff(at, axis=0), axis=1))
         durations.append(np.diff(strikes[side]))
-        ends.append(strikes[side][1:])
-    order = np.argsort(np.concatenate(ends), kind="stable")
-    return Strides(heel_strike=strikes, length=np.concatenate(lengths)[order],
-                   duration=np.concatenate(durations)[order])
+    return Strides(heel_strike=strikes, length=np.concatenate(lengths), duration=np.concatenate(durations))
