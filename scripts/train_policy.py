@@ -32,7 +32,7 @@ from gaitwarp.learn.policy_io import (actor_critic_from_config, load_muscle_netw
                                      save_policy)
 from gaitwarp.learn.muscle_net import MuscleCoordinationNetwork  # noqa: E402
 from gaitwarp.learn.muscle_training import MuscleNetworkTrainer, MuscleTrainingConfig  # noqa: E402
-from gaitwarp.learn.ppo import Trainer, TrainerConfig  # noqa: E402
+from gaitwarp.learn.ppo import PPOConfig, Trainer, TrainerConfig  # noqa: E402
 from gaitwarp.learn.samplers import ConditionSampler, SamplingMode  # noqa: E402
 from gaitwarp.sim.conditions import ConditionLayout  # noqa: E402
 from gaitwarp.sim.gait_env import GaitEnv, GaitEnvConfig  # noqa: E402
@@ -174,6 +174,8 @@ def main(argv=None):
     parser.add_argument("--learning-rate", type=float, default=3e-4, help="PPO's initial Adam learning rate")
     parser.add_argument("--desired-kl", type=float, default=0.01,
                         help="KL target of the adaptive learning rate (rsl_rl's schedule); 0 keeps it fixed")
+    parser.add_argument("--mirror-loss", type=float, default=0.0,
+                        help="weight of PPO's mirror-symmetry loss (PPOConfig.mirror_loss_coef; 0: off, Yu et al. 4)")
     parser.add_argument("--init-log-std", type=float, default=0.0,
                         help="initial log std of the actions (0: std 1 = 0.04 rad of residual, as Generative GaitNet)")
     parser.add_argument("--init-from", default=None,
@@ -233,10 +235,13 @@ def main(argv=None):
         print(f"muscle network warm start: torque error {log['muscle_torque_rms_Nm']:.1f} N m RMS", flush=True)
     config = TrainerConfig.from_dict({
         "steps_per_env": args.steps_per_env, "policy": {"init_log_std": args.init_log_std},
-        "algorithm": {"learning_rate": args.learning_rate, "desired_kl": args.desired_kl or None}})
+        "algorithm": {"learning_rate": args.learning_rate, "desired_kl": args.desired_kl or None,
+                      "mirror_loss_coef": args.mirror_loss}})
     if resumed is not None:
-        _check_same("PPO options", resumed["config"]["algorithm"], config.to_dict()["algorithm"],
-                    "pass the same --learning-rate / --desired-kl")
+        # Checkpoints from before an option existed ran with its default.
+        saved = {**dataclasses.asdict(PPOConfig()), **resumed["config"]["algorithm"]}
+        _check_same("PPO options", saved, config.to_dict()["algorithm"],
+                    "pass the same --learning-rate / --desired-kl / --mirror-loss")
         _check_same("rollout length", {"steps_per_env": resumed["config"]["steps_per_env"]},
                     {"steps_per_env": args.steps_per_env}, "pass the same --steps-per-env")
     muscle_update = _MuscleUpdate(muscle_trainer, generator, args.freeze_muscles)

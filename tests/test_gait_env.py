@@ -3,6 +3,7 @@
 import math
 
 import newton
+import numpy as np
 import pytest
 import torch
 import warp as wp
@@ -13,7 +14,7 @@ from gaitwarp.learn.samplers import ConditionSampler
 from gaitwarp.sim.conditions import FIELDS, ConditionLayout
 from gaitwarp.sim.gait_env import GaitEnv, GaitEnvConfig
 from gaitwarp.sim.muscle_control import network_input_size
-from gaitwarp.sim.reference_motion import ReferenceMotion
+from gaitwarp.sim.reference_motion import ReferenceMotion, mirror_joint_q
 
 
 @pytest.fixture(scope="module")
@@ -187,3 +188,53 @@ def test_balance_feedback_adds_its_offsets_to_the_pd_targets(spec, reference):
         env.step(actions)
     torch.testing.assert_close(wp.to_torch(balanced.controller.target_q) - wp.to_torch(plain.controller.target_q),
                                expected, atol=1e-6, rtol=0)
+
+
+def _sided(name):
+    """The other side's name by the file's conventions (FemurL / FemurR, L_Soleus / R_Soleus), else the name."""
+    if name[:2] in ("L_", "R_"):
+        return ("R_" if name[0] == "L" else "L_") + name[2:]
+    if name[-1:] in ("L", "R"):
+        return name[:-1] + ("R" if name[-1] == "L" else "L")
+    return name
+
+
+def test_mirror_maps_match_the_simulated_mirror_image(spec, reference):
+    # Agent 0: a random anatomy in a perturbed reference pose with random velocities. Agent 1: its mirror image,
+    # built independently of GaitEnv.mirror_maps (conditions swapped by name, the pose by mirror_joint_q, the
+    # phase half a cycle on), simulated: its observation must be agent 0's, mapped.
+    layout = ConditionLayout.from_spec(spec)
+    one = ConditionSampler(layout).sample(1, torch.Generator().manual_seed(3), level=1.0)
+    both = {}
+    for f in FIELDS:
+        names = layout.column_names[f]
+        value = getattr(one, f)
+        both[f] = torch.cat([value, value[:, [names.index(_sided(n)) for n in names]]])
+    torch.manual_seed(0)
+    net = MuscleCoordinationNetwork(network_input_size_for(spec), spec.muscle_count, hidden=(32, 32))
+    env = GaitEnv(spec, 2, reference, net, ConditionSampler(layout), device="cpu", conditions=type(one)(**both))
+    rng = np.random.default_rng(0)
+    q, qd = (x.double().numpy() for x in reference.pose(torch.tensor([0.3])))
+    q[:, 7:] += rng.normal(0.0, 0.1, q[:, 7:].shape)
+    qd += rng.normal(0.0, 0.5, qd.shape)
+    joint_velocity = np.zeros_like(q)
+    joint_velocity[:, 7:] = qd[:, 6:]  # non-root DoFs are the non-root coordinates' rates
+    qd_mirror = np.concatenate([qd[:, :3] * [-1.0, 1.0, 1.0], qd[:, 3:6] * [1.0, -1.0, -1.0],
+                                mirror_joint_q(spec, joint_velocity)[:, 7:]], axis=1)
+    env.phase = torch.tensor([0.3, 0.8])
+    env.sim.reset(joint_q=torch.tensor(np.concatenate([q, mirror_joint_q(spec, q)]), dtype=torch.float32),
+                  joint_qd=torch.tensor(np.concatenate([qd, qd_mirror]), dtype=torch.float32))
+    env.sim.eval_jacobians()
+    obs = env._observation()
+    observation_mirror, action_mirror = env.mirror_maps()
+    assert obs[0].abs().max() > 0.5 and (obs[0] - obs[1]).abs().max() > 0.5  # the two do differ
+    # float32 forward kinematics and passive muscle forces: errors of a few 1e-6.
+    torch.testing.assert_close(obs[1], observation_mirror(obs[0]), atol=2e-5, rtol=0)
+    x = torch.randn(4, env.num_obs)
+    torch.testing.assert_close(observation_mirror(observation_mirror(x)), x, atol=0, rtol=0)
+    # The symmetric reference cycle half a cycle on is its own mirror image: residual targets on it mirror with it.
+    phase = torch.linspace(0.0, 1.0, 41)[:-1]
+    now, later = reference.pose(phase)[0], reference.pose(phase + 0.5)[0]
+    target = torch.cat([now[:, 7:], torch.zeros(40, 1)], dim=1)
+    torch.testing.assert_close(action_mirror(target)[:, :-1], later[:, 7:], atol=1e-5, rtol=0)
+    assert now[:, 7:].abs().max() > 1.0

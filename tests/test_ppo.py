@@ -19,6 +19,7 @@ from gaitwarp.learn.ppo import (
     EmpiricalNormalization,
     PPOConfig,
     RolloutStorage,
+    SignedPermutation,
     Trainer,
     TrainerConfig,
     VecEnv,
@@ -291,6 +292,41 @@ def test_update_sees_rollout_normalization_and_adaptive_lr():
         tr.ppo.update(st)
     with pytest.raises(ValueError, match="advantage_normalization"):
         PPO(tr.actor_critic, PPOConfig(advantage_normalization="per_env"))
+
+
+class MirroredPointEnv(PointEnv):
+    """PointEnv is its own mirror image through 0: (x, target) -> (-x, -target), action -> -action."""
+
+    def mirror_maps(self):
+        return (SignedPermutation(torch.tensor([0, 1]), torch.tensor([-1.0, -1.0])),
+                SignedPermutation(torch.tensor([0]), torch.tensor([-1.0])))
+
+
+def test_mirror_loss_hand_computed_and_makes_the_policy_symmetric():
+    def asymmetry(trainer):  # RMS of mu(o) + mu(-o) over the last rollout's observations: 0 for a mirroring policy
+        obs = trainer.storage.observations.flatten(0, 1)
+        with torch.no_grad():
+            mean = trainer.actor_critic.act_inference
+            return (mean(obs) + mean(-obs)).pow(2).mean().sqrt()
+
+    config = {**TOY_CONFIG, "algorithm": {**TOY_CONFIG["algorithm"], "mirror_loss_coef": 1.0}}
+    with pytest.raises(NotImplementedError, match="mirror_maps"):
+        Trainer(PointEnv(), config)
+    mirrored = Trainer(MirroredPointEnv(seed=0), config, seed=0)
+    ac = mirrored.actor_critic
+    obs = torch.rand(256, 2) * 2.0 - 1.0
+    mean = ac.act_inference(obs)
+    expected = (mean - (-ac.act_inference(-obs))).square().mean()
+    torch.testing.assert_close(mirrored.ppo.mirror_loss(obs, mean), expected, atol=_TOLERANCE, rtol=0)
+    # The same seed without the loss: equal initial policies, trained ones that differ in symmetry.
+    plain = Trainer(MirroredPointEnv(seed=0), TOY_CONFIG, seed=0)
+    logs = {name: t.learn(20, progress=False) for name, t in (("plain", plain), ("mirrored", mirrored))}
+    assert "loss/mirror" in logs["mirrored"][-1] and "loss/mirror" not in logs["plain"][-1]
+    # Asymmetry after 20 iterations, seeds 0-4: 0.06-0.51 without the loss, 0.02-0.05 with it (0.14 and 0.03 here).
+    assert asymmetry(mirrored) < 0.5 * asymmetry(plain), (asymmetry(mirrored), asymmetry(plain))
+    assert logs["mirrored"][-1]["mean_reward"] > -0.3  # and it still learns the task (-0.14; standing still: -2/3)
+    with pytest.raises(ValueError, match="mirror_loss_coef"):
+        PPO(ac, PPOConfig(mirror_loss_coef=-1.0))
 
 
 def test_ppo_improves_point_env():

@@ -10,7 +10,9 @@ The pieces, each usable on its own:
 - :class:`VecEnv`: the environment interface (torch tensors on one device, auto-reset inside the env).
 - :class:`ActorCritic`: policy mean MLP, value MLP, log-std, :class:`EmpiricalNormalization`.
 - :class:`RolloutStorage`: preallocated ``[steps, num_envs, ...]`` buffers, GAE, minibatches.
-- :class:`PPO`: the update (clipped surrogate + value loss - entropy bonus, Adam, gradient clipping).
+- :class:`PPO`: the update (clipped surrogate + value loss - entropy bonus, optionally a mirror-symmetry
+  loss, Adam, gradient clipping).
+- :class:`SignedPermutation`: a left/right mirror of observation or action vectors, for the symmetry loss.
 - :class:`Trainer`: the on-policy loop (collect, update, log to CSV, checkpoint, resume bit-exactly).
 
 Defaults follow the Generative GaitNet predictive simulator (DESIGN.md): gamma 0.99, lambda 0.99, clip 0.2,
@@ -52,6 +54,7 @@ __all__ = [
     "PPO",
     "PPOConfig",
     "RolloutStorage",
+    "SignedPermutation",
     "Stateful",
     "Trainer",
     "TrainerConfig",
@@ -118,6 +121,35 @@ class VecEnv(abc.ABC):
             rewards (num_envs,) float, dones (num_envs,) bool (terminated or timed out), extras a dict with
             ``"time_outs"`` (num_envs,) bool and optionally ``"episode"``.
         """
+
+
+    def mirror_maps(self) -> tuple[SignedPermutation, SignedPermutation]:
+        """The left/right mirror of observations and of actions, for ``PPOConfig.mirror_loss_coef``.
+
+        An env whose task is mirror symmetric (the mirror image of a state is a state of the same task, and
+        the mirrored action is right there) returns ``(observation_mirror, action_mirror)``. Envs without
+        one need not implement it.
+        """
+        raise NotImplementedError(f"{type(self).__name__} has no mirror_maps(): it cannot train with a mirror loss")
+
+
+@dataclasses.dataclass(frozen=True)
+class SignedPermutation:
+    """``y = x[..., index] * sign``: each entry of ``y`` is one entry of ``x``, possibly negated (a mirror
+    image of a vector whose left and right parts swap and whose lateral components flip)."""
+
+    index: torch.Tensor
+    """Source entry of each output entry. Shape: (n,), long."""
+    sign: torch.Tensor
+    """+1 or -1 per output entry. Shape: (n,), float."""
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        """The mirrored vectors. Shape: (..., n) -> (..., n)."""
+        return x[..., self.index] * self.sign
+
+    def to(self, device: torch.device | str) -> SignedPermutation:
+        """The same map with its tensors on ``device``."""
+        return SignedPermutation(self.index.to(device), self.sign.to(device))
 
 
 @runtime_checkable
@@ -197,6 +229,12 @@ class PPOConfig:
     advantage_normalization: str = "batch"
     """Advantage standardization to zero mean / unit std: ``"batch"`` over the whole rollout (rsl_rl's
     default), ``"minibatch"`` within each minibatch, or ``"none"``."""
+    mirror_loss_coef: float = 0.0
+    """Weight of the mirror-symmetry loss (Yu, Turk & Liu 2018, https://arxiv.org/abs/1801.08093): the
+    mean over samples and action entries of (mu(o) - M_a mu(M_o o))^2 [action units^2], with M_o and M_a
+    the env's :meth:`VecEnv.mirror_maps`. It asks the policy to act on a mirrored state as on the state,
+    mirrored: a walk whose left and right steps are alike, learned from both sides' samples at once.
+    0: off (the paper uses 4; rsl_rl's examples 0.1 to 1)."""
 
 
 @dataclasses.dataclass
@@ -625,20 +663,30 @@ class RolloutStorage:
 class PPO:
     """The PPO update of an :class:`ActorCritic` from a :class:`RolloutStorage`.
 
-    Loss per minibatch = clipped surrogate + value_loss_coef * value loss - entropy_coef * mean entropy,
-    minimized by Adam over all of the actor-critic's parameters (both MLPs and the log-std).
+    Loss per minibatch = clipped surrogate + value_loss_coef * value loss - entropy_coef * mean entropy
+    + mirror_loss_coef * mirror loss, minimized by Adam over all of the actor-critic's parameters (both MLPs
+    and the log-std).
 
     Args:
         actor_critic: The model to train (already on its device).
         cfg: Options; :class:`PPOConfig` defaults if None.
+        mirror: ``(observation_mirror, action_mirror)`` (:meth:`VecEnv.mirror_maps`); needed when
+            ``cfg.mirror_loss_coef`` > 0.
     """
 
-    def __init__(self, actor_critic: ActorCritic, cfg: PPOConfig | None = None):
+    def __init__(self, actor_critic: ActorCritic, cfg: PPOConfig | None = None,
+                 mirror: tuple[SignedPermutation, SignedPermutation] | None = None):
         self.cfg = cfg = cfg or PPOConfig()
         if cfg.advantage_normalization not in ("batch", "minibatch", "none"):
             raise ValueError(
                 f"advantage_normalization {cfg.advantage_normalization!r} is not one of 'batch', 'minibatch', 'none'"
             )
+        if cfg.mirror_loss_coef < 0.0:
+            raise ValueError(f"mirror_loss_coef must be >= 0, got {cfg.mirror_loss_coef}")
+        if cfg.mirror_loss_coef > 0.0 and mirror is None:
+            raise ValueError("mirror_loss_coef > 0 needs the env's mirror maps (PPO(..., mirror=env.mirror_maps()))")
+        self.mirror = mirror if cfg.mirror_loss_coef > 0.0 else None
+        """``(observation_mirror, action_mirror)`` of the mirror loss, or None when it is off."""
         self.actor_critic = actor_critic
         self.learning_rate = cfg.learning_rate
         """Current learning rate (changes under the adaptive schedule)."""
@@ -674,6 +722,14 @@ class PPO:
         values_clipped = old_values + (values - old_values).clamp(-clip, clip)
         return torch.max((values - returns).square(), (values_clipped - returns).square()).mean()
 
+    def mirror_loss(self, observations: torch.Tensor, mean: torch.Tensor) -> torch.Tensor:
+        """Mean of (mu(o) - M_a mu(M_o o))^2 over samples and action entries; ``mean`` is mu(o) [B, actions]."""
+        observation_mirror, action_mirror = self.mirror
+        ac = self.actor_critic
+        # Both terms carry gradients (Yu et al. 2018): the policy moves toward its own mirror image.
+        mirrored_mean = ac.actor(ac.obs_normalizer(observation_mirror(observations)))
+        return (mean - action_mirror(mirrored_mean)).square().mean()
+
     def update(self, storage: RolloutStorage) -> dict[str, float]:
         """Run ``num_epochs x num_minibatches`` gradient steps on the rollout in ``storage``.
 
@@ -682,7 +738,7 @@ class PPO:
         Returns:
             Means over the minibatches of ``loss/surrogate``, ``loss/value``, ``loss/entropy`` (the mean
             entropy), ``kl`` (KL(old || new) before each step), ``clip_fraction`` (share of samples with
-            ``|r - 1| > clip``), and the final ``learning_rate``.
+            ``|r - 1| > clip``), ``loss/mirror`` when the mirror loss is on, and the final ``learning_rate``.
         """
         if not storage.returns_ready:
             raise RuntimeError("PPO.update needs a full rollout with returns: call storage.compute_returns() first")
@@ -692,7 +748,7 @@ class PPO:
         if cfg.advantage_normalization == "batch":
             # Standardize over the whole rollout: A <- (A - mean(A)) / (std(A) + 1e-8)
             advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
-        sums = torch.zeros(5, device=storage.device)
+        sums = torch.zeros(6, device=storage.device)
         count = 0
         for mb in storage.minibatches(cfg.num_minibatches, cfg.num_epochs, advantages=advantages):
             adv = mb.advantages
@@ -717,16 +773,24 @@ class PPO:
             value_loss = self.value_loss(value, mb.values, mb.returns, cfg.clip if cfg.use_clipped_value_loss else None)
             # Total loss: surrogate + c_v * value loss - c_e * entropy
             loss = surrogate + cfg.value_loss_coef * value_loss - cfg.entropy_coef * entropy
+            mirror_loss = torch.zeros((), device=storage.device)
+            if self.mirror is not None:
+                mirror_loss = self.mirror_loss(mb.observations, mean)
+                loss = loss + cfg.mirror_loss_coef * mirror_loss
             self.optimizer.zero_grad(set_to_none=True)
             loss.backward()
             if cfg.max_grad_norm is not None:
                 nn.utils.clip_grad_norm_(ac.parameters(), cfg.max_grad_norm)
             self.optimizer.step()
-            sums += torch.stack([surrogate.detach(), value_loss.detach(), entropy.detach(), kl, clip_fraction])
+            sums += torch.stack([surrogate.detach(), value_loss.detach(), entropy.detach(), kl, clip_fraction,
+                                 mirror_loss.detach()])
             count += 1
         means = (sums / max(count, 1)).tolist()  # one host sync per update
-        keys = ("loss/surrogate", "loss/value", "loss/entropy", "kl", "clip_fraction")
-        return {**dict(zip(keys, means)), "learning_rate": self.learning_rate}
+        keys = ("loss/surrogate", "loss/value", "loss/entropy", "kl", "clip_fraction", "loss/mirror")
+        out = dict(zip(keys, means))
+        if self.mirror is None:
+            del out["loss/mirror"]
+        return {**out, "learning_rate": self.learning_rate}
 
     def state_dict(self) -> dict[str, Any]:
         """Optimizer state and the current learning rate."""
@@ -893,7 +957,11 @@ class Trainer:
         self.env = env
         self.device = torch.device(env.device)
         self.actor_critic = ActorCritic(env.num_obs, env.num_actions, cfg.policy).to(self.device)
-        self.ppo = PPO(self.actor_critic, cfg.algorithm)
+        mirror = None
+        if cfg.algorithm.mirror_loss_coef > 0.0:
+            observation_mirror, action_mirror = env.mirror_maps()
+            mirror = (observation_mirror.to(self.device), action_mirror.to(self.device))
+        self.ppo = PPO(self.actor_critic, cfg.algorithm, mirror=mirror)
         self.storage = RolloutStorage(cfg.steps_per_env, env.num_envs, env.num_obs, env.num_actions, self.device)
         self.callbacks: list[Callback] = list(callbacks)
         """Per-iteration hooks; append to add more."""

@@ -25,13 +25,13 @@ from ..kernels import assistance
 from ..learn.checkpoint import load_checkpoint
 from ..learn.muscle_net import NETWORK_INPUT_SCALE, MuscleCoordinationNetwork
 from ..learn.policy_io import load_muscle_network, load_policy
-from ..learn.ppo import ActorCritic, VecEnv
+from ..learn.ppo import ActorCritic, SignedPermutation, VecEnv
 from ..learn.samplers import ConditionSampler
 from .builder import build_model
 from .conditions import Conditions
 from .balance import TUNED_GAINS, BalanceFeedback
 from .muscle_control import MuscleNetworkController
-from .reference_motion import ReferenceMotion, leg_scale
+from .reference_motion import ReferenceMotion, leg_scale, mirror_body_map, mirror_joint_q
 from .rotations import torch_heading, torch_quat_rotate, torch_quat_to_matrix, torch_to_heading_frame
 from .simulator import Simulator, SimulatorConfig
 from .spec import MusculoskeletonSpec
@@ -221,6 +221,63 @@ class GaitEnv(VecEnv):
             0.1 * angular.reshape(self.num_envs, -1), torch.sin(phase)[:, None], torch.cos(phase)[:, None],
             self.sim.torch("jtp")[:, 6:] / NETWORK_INPUT_SCALE, self._normalized_conditions(),
         ], dim=1)
+
+    def mirror_maps(self) -> tuple[SignedPermutation, SignedPermutation]:
+        """The observation and action of the mirror image (x -> -x in the heading frame, left <-> right).
+
+        Each observation block maps body by body onto the mirror body (:func:`mirror_body_map`): positions and
+        linear velocities flip x, rotations R -> S R S up to the signs of the body's axes (S = diag(-1, 1, 1)),
+        angular velocities (axial vectors) flip y and z; the phase moves half a cycle (the reference is left/right symmetric, so its
+        mirror image half a cycle on is itself); the passive generalized forces and the residual actions
+        map as the joint coordinates (:func:`mirror_joint_q`); conditions swap their left and right columns;
+        the phase-speed action stays. ``tests/test_gait_env.py`` checks the observation map against the
+        simulated mirror image of a state.
+        """
+        spec, B = self.spec, self.msm.body_count
+        body = torch.as_tensor(mirror_body_map(spec), dtype=torch.long)
+        s = torch.tensor([-1.0, 1.0, 1.0])
+
+        def per_body(sign):  # a [B, k] block: body b reads its mirror body's entries, times sign [k]
+            k = sign.shape[0]
+            return (body[:, None] * k + torch.arange(k)).flatten(), sign.repeat(B)
+
+        # Joint coordinates without the root's 7 (= DoFs without the root's 6): a signed permutation.
+        coordinate_count = self.msm.dof_count + 1
+        images = mirror_joint_q(spec, np.eye(coordinate_count))[7:, 7:]  # row k: the image of unit vector k
+        source, target = np.nonzero(images)
+        coordinate = torch.empty(coordinate_count - 7, dtype=torch.long)
+        coordinate_sign = torch.empty(coordinate_count - 7)
+        coordinate[target] = torch.as_tensor(source)
+        coordinate_sign[target] = torch.as_tensor(images[source, target], dtype=torch.float32)
+        # Body frames: the mirror image of body m's rotation R is S R S C_b, where C_b = S R_m0^T S R_b0 (zero
+        # pose) turns the mirror body's reflected frame into this body's (diag(1, -1, -1) for the sided bodies,
+        # whose frames are turned half a revolution about x in the file). The 6-D block holds R's first two columns.
+        zero_pose = torch_quat_to_matrix(torch.as_tensor(spec.body_xform[:, 3:7], dtype=torch.float32))
+        S = torch.diag(s)
+        frame = S @ zero_pose[body].transpose(-1, -2) @ S @ zero_pose
+        frame_sign = torch.diagonal(frame, dim1=-2, dim2=-1).sign()
+        if (frame - torch.diag_embed(frame_sign)).abs().max() > 1e-3:
+            raise NotImplementedError("mirror_maps needs body frames that mirror onto each other up to axis signs")
+        rotation_sign = (s[None, :, None] * s[None, None, :2] * frame_sign[:, None, :2]).flatten()
+        rotation = per_body(torch.ones(6))[0], rotation_sign
+        blocks = [per_body(s), rotation, per_body(s), per_body(-s),
+                  (torch.tensor([0, 1]), torch.tensor([-1.0, -1.0])), (coordinate, coordinate_sign)]
+        names = self.msm.condition_layout.column_names
+        for f in ("gait", "skeleton", "torsion", "muscle_length", "muscle_force"):
+            columns = [names[f][int(c)] for c in self._muscle_columns[f]] if f in self._muscle_columns else names[f]
+            blocks.append((torch.tensor([columns.index(mirror_name(n, columns)) for n in columns]),
+                           torch.ones(len(columns))))
+        index, sign, start = [], [], 0
+        for block_index, block_sign in blocks:
+            index.append(block_index + start)
+            sign.append(block_sign)
+            start += block_index.shape[0]
+        if start != self.num_obs:
+            raise RuntimeError(f"mirror_maps covers {start} observation entries of {self.num_obs}")
+        observation = SignedPermutation(torch.cat(index), torch.cat(sign).float())
+        action = SignedPermutation(torch.cat([coordinate, torch.tensor([coordinate.shape[0]])]),
+                                   torch.cat([coordinate_sign, torch.ones(1)]))
+        return observation.to(self.device), action.to(self.device)
 
     # --- reward and termination ------------------------------------------------------------------------------
     def _reference_pose(self):
@@ -425,6 +482,16 @@ class GaitEnv(VecEnv):
         self.sim.set_conditions(conditions.to(self.device), ids)
         self._restart(mask)
         return mask
+
+
+def mirror_name(name: str, names: list[str]) -> str:
+    """The left/right counterpart of a body or muscle name among ``names`` (``FemurL`` <-> ``FemurR``,
+    ``L_Soleus`` <-> ``R_Soleus``), or the name itself for one on the midline."""
+    for image in (name[:-1] + {"L": "R", "R": "L"}.get(name[-1:], name[-1:]),
+                  {"L_": "R_", "R_": "L_"}.get(name[:2], name[:2]) + name[2:]):
+        if image != name and image in names:
+            return image
+    return name
 
 
 def fallen_agents(sim: Simulator, config: GaitEnvConfig) -> torch.Tensor:
