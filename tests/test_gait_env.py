@@ -70,7 +70,7 @@ def test_reward_is_maximal_on_the_reference_motion(spec, reference):
 
 
 def test_fall_terminates_and_restarts(spec, reference):
-    env = _env(spec, reference)
+    env = _env(spec, reference, alive_reward=0.25)
     env.reset()
     q = env.sim.torch("joint_q")
     # Agent 1 lies face down: root turned 90 deg about x, pelvis 0.15 m above the ground.
@@ -80,6 +80,9 @@ def test_fall_terminates_and_restarts(spec, reference):
     assert env.fallen().tolist() == [False, True, False]
     obs, reward, done, extras = env.step(torch.zeros(3, env.num_actions))
     assert bool(done[1]) and not bool(extras["time_outs"][1]) and float(reward[1]) == 0.0
+    # The upright agents earn the product of the terms plus the alive reward; the fallen one nothing.
+    product = torch.stack(list(extras["reward_terms"].values())).prod(0)
+    torch.testing.assert_close(reward[[0, 2]], product[[0, 2]] + 0.25, atol=1e-6, rtol=0)
     assert int(env.episode_step[1]) == 0 and int(env.episode_step[0]) == 1
     assert float(env.sim.torch("body_q")[1, 0, 1]) > 0.8  # restarted standing on the reference cycle
     assert torch.isfinite(obs).all()

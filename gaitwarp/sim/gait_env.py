@@ -77,6 +77,10 @@ class GaitEnvConfig:
     """r_step = exp(-w |foot position - reference foot position|^2 [m^2]), pelvis-relative, both feet."""
     metabolic_weight: float = 8.0
     """r_metabolic = exp(-w mean(|activation|)^2) (Generative GaitNet)."""
+    alive_reward: float = 0.0
+    """Reward per control step that ends upright, added to the product of the terms (0: Generative GaitNet's
+    product alone). The product is near 0 once the feet leave the reference's places, and so is then the
+    price of a fall; a constant keeps the fall expensive (DeepMimic-style survival reward)."""
     assistance_height_stiffness: float = 100.0
     """Virtual assistance (:mod:`gaitwarp.kernels.assistance`) at level 1: pelvis height support [1/s^2 per kg]
     toward the reference pelvis height (10 cm low: the body's weight) ..."""
@@ -409,7 +413,7 @@ class GaitEnv(VecEnv):
         fallen = self.fallen()
         # A fall earns nothing: the product of the terms on a falling body would still reward its last pose.
         reward = torch.where(fallen, torch.zeros_like(fallen, dtype=torch.float32),
-                             terms["head"] * terms["velocity"] * terms["step"] * terms["metabolic"])
+                             terms["head"] * terms["velocity"] * terms["step"] * terms["metabolic"] + cfg.alive_reward)
         self.episode_step += 1
         self.episode_return += reward
         time_out = (self.episode_step >= cfg.horizon) & ~fallen
