@@ -194,7 +194,8 @@ def test_balance_feedback_adds_its_offsets_to_the_pd_targets(spec, reference):
 
 
 def _sided(name):
-    """The other side's name by the file's conventions (FemurL / FemurR, L_Soleus / R_Soleus), else the name."""
+    """The other side's name by the file's conventions (FemurL / FemurR, L_Soleus / R_Soleus), else the name.
+    (The same rule as gaitwarp's ``mirror_name``: the simulated check below tests the physics it implies.)"""
     if name[:2] in ("L_", "R_"):
         return ("R_" if name[0] == "L" else "L_") + name[2:]
     if name[-1:] in ("L", "R"):
@@ -231,13 +232,17 @@ def test_mirror_maps_match_the_simulated_mirror_image(spec, reference):
     obs = env._observation()
     observation_mirror, action_mirror = env.mirror_maps()
     assert obs[0].abs().max() > 0.5 and (obs[0] - obs[1]).abs().max() > 0.5  # the two do differ
-    # float32 forward kinematics and passive muscle forces: errors of a few 1e-6.
-    torch.testing.assert_close(obs[1], observation_mirror(obs[0]), atol=2e-5, rtol=0)
+    # float32 forward kinematics and passive muscle forces: errors up to 2e-6 measured, bound 1e-5.
+    torch.testing.assert_close(obs[1], observation_mirror(obs[0]), atol=1e-5, rtol=0)
     x = torch.randn(4, env.num_obs)
     torch.testing.assert_close(observation_mirror(observation_mirror(x)), x, atol=0, rtol=0)
     # The symmetric reference cycle half a cycle on is its own mirror image: residual targets on it mirror with it.
     phase = torch.linspace(0.0, 1.0, 41)[:-1]
     now, later = reference.pose(phase)[0], reference.pose(phase + 0.5)[0]
-    target = torch.cat([now[:, 7:], torch.zeros(40, 1)], dim=1)
-    torch.testing.assert_close(action_mirror(target)[:, :-1], later[:, 7:], atol=1e-5, rtol=0)
+    phase_speed = torch.linspace(-1.0, 1.0, 40)[:, None]
+    target = torch.cat([now[:, 7:], phase_speed], dim=1)
+    torch.testing.assert_close(action_mirror(target), torch.cat([later[:, 7:], phase_speed], dim=1), atol=1e-5, rtol=0)
     assert now[:, 7:].abs().max() > 1.0
+    env.reference = ReferenceMotion.from_bvh(spec, symmetric=False)  # the capture as it is: no mirror map
+    with pytest.raises(ValueError, match="not its own mirror image"):
+        env.mirror_maps()

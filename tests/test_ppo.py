@@ -1,5 +1,6 @@
 """PPO pieces against hand-computed targets, an end-to-end toy task, and bit-exact checkpoint resume (CPU)."""
 
+import copy
 import csv
 import dataclasses
 import math
@@ -315,14 +316,26 @@ def test_mirror_loss_hand_computed_and_makes_the_policy_symmetric():
     mirrored = Trainer(MirroredPointEnv(seed=0), config, seed=0)
     ac = mirrored.actor_critic
     obs = torch.rand(256, 2) * 2.0 - 1.0
+    # An off-centre normalizer: the mirror must act on raw observations, before the normalization.
+    normalizer = EmpiricalNormalization(2)
+    normalizer.update(torch.tensor([[0.5, -0.3], [1.5, 0.9], [0.1, 0.4]]))
+    snapshot = copy.deepcopy(ac.obs_normalizer.state_dict())
+    ac.obs_normalizer.load_state_dict(normalizer.state_dict())
     mean = ac.act_inference(obs)
     expected = (mean - (-ac.act_inference(-obs))).square().mean()
-    torch.testing.assert_close(mirrored.ppo.mirror_loss(obs, mean), expected, atol=_TOLERANCE, rtol=0)
+    loss = mirrored.ppo.mirror_loss(obs, mean)
+    torch.testing.assert_close(loss, expected, atol=_TOLERANCE, rtol=0)
+    # The same gradient as the hand-written loss, whose mirrored branch is live too (Yu et al. 2018).
+    params = list(ac.actor.parameters())
+    for got, want in zip(torch.autograd.grad(loss, params, retain_graph=True), torch.autograd.grad(expected, params)):
+        torch.testing.assert_close(got, want, atol=1e-6, rtol=1e-5)
+    ac.obs_normalizer.load_state_dict(snapshot)
     # The same seed without the loss: equal initial policies, trained ones that differ in symmetry.
     plain = Trainer(MirroredPointEnv(seed=0), TOY_CONFIG, seed=0)
     logs = {name: t.learn(20, progress=False) for name, t in (("plain", plain), ("mirrored", mirrored))}
     assert "loss/mirror" in logs["mirrored"][-1] and "loss/mirror" not in logs["plain"][-1]
-    # Asymmetry after 20 iterations, seeds 0-4: 0.06-0.51 without the loss, 0.02-0.05 with it (0.14 and 0.03 here).
+    # Asymmetry after 20 iterations of seed 0 in this order: 0.14 without the loss, 0.03 with it (the bounds
+    # are fitted to seed 0; seeds 1-4 give ratios of 0.1-0.5 here, since plain training is sometimes symmetric).
     assert asymmetry(mirrored) < 0.5 * asymmetry(plain), (asymmetry(mirrored), asymmetry(plain))
     assert logs["mirrored"][-1]["mean_reward"] > -0.3  # and it still learns the task (-0.14; standing still: -2/3)
     with pytest.raises(ValueError, match="mirror_loss_coef"):

@@ -122,7 +122,6 @@ class VecEnv(abc.ABC):
             ``"time_outs"`` (num_envs,) bool and optionally ``"episode"``.
         """
 
-
     def mirror_maps(self) -> tuple[SignedPermutation, SignedPermutation]:
         """The left/right mirror of observations and of actions, for ``PPOConfig.mirror_loss_coef``.
 
@@ -133,7 +132,7 @@ class VecEnv(abc.ABC):
         raise NotImplementedError(f"{type(self).__name__} has no mirror_maps(): it cannot train with a mirror loss")
 
 
-@dataclasses.dataclass(frozen=True)
+@dataclasses.dataclass(frozen=True, eq=False)
 class SignedPermutation:
     """``y = x[..., index] * sign``: each entry of ``y`` is one entry of ``x``, possibly negated (a mirror
     image of a vector whose left and right parts swap and whose lateral components flip)."""
@@ -234,7 +233,8 @@ class PPOConfig:
     mean over samples and action entries of (mu(o) - M_a mu(M_o o))^2 [action units^2], with M_o and M_a
     the env's :meth:`VecEnv.mirror_maps`. It asks the policy to act on a mirrored state as on the state,
     mirrored: a walk whose left and right steps are alike, learned from both sides' samples at once.
-    0: off (the paper uses 4; rsl_rl's examples 0.1 to 1)."""
+    0: off (the paper uses 4; rsl_rl's examples 0.1 to 1). Its gradient shares ``max_grad_norm`` with the
+    others, so a large weight can take most of the clipped step; the state-independent log-std is left free."""
 
 
 @dataclasses.dataclass
@@ -674,7 +674,7 @@ class PPO:
             ``cfg.mirror_loss_coef`` > 0.
     """
 
-    def __init__(self, actor_critic: ActorCritic, cfg: PPOConfig | None = None,
+    def __init__(self, actor_critic: ActorCritic, cfg: PPOConfig | None = None, *,
                  mirror: tuple[SignedPermutation, SignedPermutation] | None = None):
         self.cfg = cfg = cfg or PPOConfig()
         if cfg.advantage_normalization not in ("batch", "minibatch", "none"):
@@ -723,7 +723,10 @@ class PPO:
         return torch.max((values - returns).square(), (values_clipped - returns).square()).mean()
 
     def mirror_loss(self, observations: torch.Tensor, mean: torch.Tensor) -> torch.Tensor:
-        """Mean of (mu(o) - M_a mu(M_o o))^2 over samples and action entries; ``mean`` is mu(o) [B, actions]."""
+        """Mean of (mu(o) - M_a mu(M_o o))^2 over samples and action entries; ``observations`` are raw
+        [B, obs] and ``mean`` is mu(o) [B, actions]."""
+        if self.mirror is None:
+            raise RuntimeError("the mirror loss is off (PPOConfig.mirror_loss_coef = 0): PPO has no mirror maps")
         observation_mirror, action_mirror = self.mirror
         ac = self.actor_critic
         # Both terms carry gradients (Yu et al. 2018): the policy moves toward its own mirror image.
@@ -748,7 +751,7 @@ class PPO:
         if cfg.advantage_normalization == "batch":
             # Standardize over the whole rollout: A <- (A - mean(A)) / (std(A) + 1e-8)
             advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
-        sums = torch.zeros(6, device=storage.device)
+        sums = torch.zeros(5 if self.mirror is None else 6, device=storage.device)
         count = 0
         for mb in storage.minibatches(cfg.num_minibatches, cfg.num_epochs, advantages=advantages):
             adv = mb.advantages
@@ -773,24 +776,21 @@ class PPO:
             value_loss = self.value_loss(value, mb.values, mb.returns, cfg.clip if cfg.use_clipped_value_loss else None)
             # Total loss: surrogate + c_v * value loss - c_e * entropy
             loss = surrogate + cfg.value_loss_coef * value_loss - cfg.entropy_coef * entropy
-            mirror_loss = torch.zeros((), device=storage.device)
+            logged = [surrogate.detach(), value_loss.detach(), entropy.detach(), kl, clip_fraction]
             if self.mirror is not None:
                 mirror_loss = self.mirror_loss(mb.observations, mean)
                 loss = loss + cfg.mirror_loss_coef * mirror_loss
+                logged.append(mirror_loss.detach())
             self.optimizer.zero_grad(set_to_none=True)
             loss.backward()
             if cfg.max_grad_norm is not None:
                 nn.utils.clip_grad_norm_(ac.parameters(), cfg.max_grad_norm)
             self.optimizer.step()
-            sums += torch.stack([surrogate.detach(), value_loss.detach(), entropy.detach(), kl, clip_fraction,
-                                 mirror_loss.detach()])
+            sums += torch.stack(logged)
             count += 1
         means = (sums / max(count, 1)).tolist()  # one host sync per update
         keys = ("loss/surrogate", "loss/value", "loss/entropy", "kl", "clip_fraction", "loss/mirror")
-        out = dict(zip(keys, means))
-        if self.mirror is None:
-            del out["loss/mirror"]
-        return {**out, "learning_rate": self.learning_rate}
+        return {**dict(zip(keys, means)), "learning_rate": self.learning_rate}
 
     def state_dict(self) -> dict[str, Any]:
         """Optimizer state and the current learning rate."""

@@ -80,7 +80,7 @@ class GaitEnvConfig:
     alive_reward: float = 0.0
     """Reward per control step that ends upright, added to the product of the terms (0: Generative GaitNet's
     product alone). The product is near 0 once the feet leave the reference's places, and so is then the
-    price of a fall; a constant keeps the fall expensive (DeepMimic-style survival reward)."""
+    price of a fall; a constant keeps the fall expensive (the ``healthy_reward`` of Gym's locomotion tasks)."""
     assistance_height_stiffness: float = 100.0
     """Virtual assistance (:mod:`gaitwarp.kernels.assistance`) at level 1: pelvis height support [1/s^2 per kg]
     toward the reference pelvis height (10 cm low: the body's weight) ..."""
@@ -229,13 +229,14 @@ class GaitEnv(VecEnv):
     def mirror_maps(self) -> tuple[SignedPermutation, SignedPermutation]:
         """The observation and action of the mirror image (x -> -x in the heading frame, left <-> right).
 
-        Each observation block maps body by body onto the mirror body (:func:`mirror_body_map`): positions and
-        linear velocities flip x, rotations R -> S R S up to the signs of the body's axes (S = diag(-1, 1, 1)),
-        angular velocities (axial vectors) flip y and z; the phase moves half a cycle (the reference is left/right symmetric, so its
-        mirror image half a cycle on is itself); the passive generalized forces and the residual actions
-        map as the joint coordinates (:func:`mirror_joint_q`); conditions swap their left and right columns;
-        the phase-speed action stays. ``tests/test_gait_env.py`` checks the observation map against the
-        simulated mirror image of a state.
+        Each observation block maps body by body onto the mirror body (:func:`mirror_body_map`): positions
+        and linear velocities flip x, rotations R -> S R S up to the signs of the body's axes (S = diag(-1,
+        1, 1)), angular velocities (axial vectors) flip y and z; the phase moves half a cycle (the reference
+        is left/right symmetric, so its mirror image half a cycle on is itself); the passive generalized
+        forces and the residual actions map as the joint coordinates (:func:`mirror_joint_q`); conditions
+        swap their left and right columns; the phase-speed action stays. ``tests/test_gait_env.py`` checks the observation map against the
+        simulated mirror image of a state. Raises ``ValueError`` if the reference cycle, a condition's
+        bounds or the conditioned muscles are not left/right symmetric (then no such map exists).
         """
         spec, B = self.spec, self.msm.body_count
         body = torch.as_tensor(mirror_body_map(spec), dtype=torch.long)
@@ -268,9 +269,18 @@ class GaitEnv(VecEnv):
                   (torch.tensor([0, 1]), torch.tensor([-1.0, -1.0])), (coordinate, coordinate_sign)]
         names = self.msm.condition_layout.column_names
         for f in ("gait", "skeleton", "torsion", "muscle_length", "muscle_force"):
-            columns = [names[f][int(c)] for c in self._muscle_columns[f]] if f in self._muscle_columns else names[f]
-            blocks.append((torch.tensor([columns.index(mirror_name(n, columns)) for n in columns]),
-                           torch.ones(len(columns))))
+            columns = names[f]
+            if f in self._muscle_columns:
+                columns = [columns[int(c)] for c in self._muscle_columns[f].cpu()]
+            image = torch.tensor([columns.index(mirror_name(n, columns)) for n in columns])
+            unpaired = [n for n, i in zip(columns, image.tolist()) if columns[i] == n and mirror_name(n, names[f]) != n]
+            lo, hi = self._condition_lo[f].cpu(), self._condition_hi[f].cpu()
+            if f in self._muscle_columns:
+                lo, hi = lo[self._muscle_columns[f].cpu()], hi[self._muscle_columns[f].cpu()]
+            if unpaired or not (torch.equal(lo[image], lo) and torch.equal(hi[image], hi)):
+                raise ValueError(f"condition field {f!r} is not left/right symmetric (columns without their "
+                                 f"counterpart: {unpaired[:5]}, or other bounds for the two sides)")
+            blocks.append((image, torch.ones(len(columns))))
         index, sign, start = [], [], 0
         for block_index, block_sign in blocks:
             index.append(block_index + start)
@@ -281,6 +291,12 @@ class GaitEnv(VecEnv):
         observation = SignedPermutation(torch.cat(index), torch.cat(sign).float())
         action = SignedPermutation(torch.cat([coordinate, torch.tensor([coordinate.shape[0]])]),
                                    torch.cat([coordinate_sign, torch.ones(1)]))
+        phase = torch.linspace(0.0, 1.0, 21, device=self.device)[:-1]
+        now, later = (self.reference.pose(p)[0][:, 7:].cpu() for p in (phase, phase + 0.5))
+        asymmetry = (later - now[:, coordinate] * coordinate_sign).abs().max()
+        if asymmetry > 1e-3:
+            raise ValueError(f"the reference cycle half a cycle on is not its own mirror image (off by up to "
+                             f"{float(asymmetry):.3g} rad): build it with ReferenceMotion.from_bvh(symmetric=True)")
         return observation.to(self.device), action.to(self.device)
 
     # --- reward and termination ------------------------------------------------------------------------------
