@@ -235,8 +235,9 @@ class GaitEnv(VecEnv):
         is left/right symmetric, so its mirror image half a cycle on is itself); the passive generalized
         forces and the residual actions map as the joint coordinates (:func:`mirror_joint_q`); conditions
         swap their left and right columns; the phase-speed action stays. ``tests/test_gait_env.py`` checks
-        the observation map against the simulated mirror image of a state. Raises ``ValueError`` if the reference cycle, a condition's
-        bounds or the conditioned muscles are not left/right symmetric (then no such map exists).
+        the observation map against the simulated mirror image of a state. Raises ``ValueError`` if the
+        reference cycle, a condition's bounds or the conditioned muscles are not left/right symmetric (then
+        no such map exists).
         """
         spec, B = self.spec, self.msm.body_count
         body = torch.as_tensor(mirror_body_map(spec), dtype=torch.long)
