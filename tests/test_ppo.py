@@ -342,6 +342,23 @@ def test_mirror_loss_hand_computed_and_makes_the_policy_symmetric():
         PPO(ac, PPOConfig(mirror_loss_coef=-1.0))
 
 
+def test_explained_variance_hand_computed_and_logged():
+    tr = Trainer(PointEnv(seed=2), TOY_CONFIG, seed=2)
+    tr.collect()
+    st = tr.storage
+    returns = st.returns.clone()
+    r = returns.flatten().double()
+    v = st.values.flatten().double()
+    expected = 1.0 - ((r - v) - (r - v).mean()).pow(2).sum() / (r - r.mean()).pow(2).sum()
+    torch.testing.assert_close(PPO.explained_variance(st).double(), expected, atol=1e-5, rtol=0)
+    st.values.copy_(returns)  # a critic that predicts the returns: 1
+    assert abs(float(PPO.explained_variance(st)) - 1.0) < 1e-6
+    st.values.fill_(0.37)  # one no better than a constant: 0
+    assert abs(float(PPO.explained_variance(st))) < 1e-5
+    log = tr.learn(1, progress=False)[0]
+    assert -5.0 < log["value/explained_variance"] <= 1.0
+
+
 def test_ppo_improves_point_env():
     # Standing still earns -2/3 per step; the initial policy (mean ~0, std 0.6) about that. After 40
     # iterations (40 x 64 x 16 = 41k steps, ~1.5 s) seeds 0-2 reach about -0.15 (DESIGN: gaitnet PPO

@@ -733,6 +733,14 @@ class PPO:
         mirrored_mean = ac.actor(ac.obs_normalizer(observation_mirror(observations)))
         return (mean - action_mirror(mirrored_mean)).square().mean()
 
+    @staticmethod
+    def explained_variance(storage: RolloutStorage) -> torch.Tensor:
+        """1 - Var(R - V) / Var(R) over the rollout, V the values predicted while collecting it and R its GAE
+        returns: 1 for a critic that predicts the returns, 0 for one no better than their mean, < 0 worse
+        (e.g. after the rewards changed under it). A 0-d tensor."""
+        returns, values = storage.returns.flatten(), storage.values.flatten()
+        return 1.0 - (returns - values).var() / returns.var().clamp(min=1e-12)
+
     def update(self, storage: RolloutStorage) -> dict[str, float]:
         """Run ``num_epochs x num_minibatches`` gradient steps on the rollout in ``storage``.
 
@@ -741,12 +749,14 @@ class PPO:
         Returns:
             Means over the minibatches of ``loss/surrogate``, ``loss/value``, ``loss/entropy`` (the mean
             entropy), ``kl`` (KL(old || new) before each step), ``clip_fraction`` (share of samples with
-            ``|r - 1| > clip``), ``loss/mirror`` when the mirror loss is on, and the final ``learning_rate``.
+            ``|r - 1| > clip``), ``loss/mirror`` when the mirror loss is on, the final ``learning_rate`` and
+            ``value/explained_variance`` of the rollout's own value predictions (:meth:`explained_variance`).
         """
         if not storage.returns_ready:
             raise RuntimeError("PPO.update needs a full rollout with returns: call storage.compute_returns() first")
         cfg = self.cfg
         ac = self.actor_critic
+        explained = self.explained_variance(storage)
         advantages = storage.advantages
         if cfg.advantage_normalization == "batch":
             # Standardize over the whole rollout: A <- (A - mean(A)) / (std(A) + 1e-8)
@@ -788,9 +798,9 @@ class PPO:
             self.optimizer.step()
             sums += torch.stack(logged)
             count += 1
-        means = (sums / max(count, 1)).tolist()  # one host sync per update
+        *means, explained = torch.cat([sums / max(count, 1), explained[None]]).tolist()  # one host sync per update
         keys = ("loss/surrogate", "loss/value", "loss/entropy", "kl", "clip_fraction", "loss/mirror")
-        return {**dict(zip(keys, means)), "learning_rate": self.learning_rate}
+        return {**dict(zip(keys, means)), "learning_rate": self.learning_rate, "value/explained_variance": explained}
 
     def state_dict(self) -> dict[str, Any]:
         """Optimizer state and the current learning rate."""
