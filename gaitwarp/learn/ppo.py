@@ -126,8 +126,8 @@ class VecEnv(abc.ABC):
         """The left/right mirror of observations and of actions, for ``PPOConfig.mirror_loss_coef``.
 
         An env whose task is mirror symmetric (the mirror image of a state is a state of the same task, and
-        the mirrored action is right there) returns ``(observation_mirror, action_mirror)``. Envs without
-        one need not implement it.
+        the mirrored action is right there) returns ``(observation_mirror, action_mirror)``, their tensors on
+        :attr:`device`. Envs without one need not implement it.
         """
         raise NotImplementedError(f"{type(self).__name__} has no mirror_maps(): it cannot train with a mirror loss")
 
@@ -967,10 +967,7 @@ class Trainer:
         self.env = env
         self.device = torch.device(env.device)
         self.actor_critic = ActorCritic(env.num_obs, env.num_actions, cfg.policy).to(self.device)
-        mirror = None
-        if cfg.algorithm.mirror_loss_coef > 0.0:
-            observation_mirror, action_mirror = env.mirror_maps()
-            mirror = (observation_mirror.to(self.device), action_mirror.to(self.device))
+        mirror = env.mirror_maps() if cfg.algorithm.mirror_loss_coef > 0.0 else None
         self.ppo = PPO(self.actor_critic, cfg.algorithm, mirror=mirror)
         self.storage = RolloutStorage(cfg.steps_per_env, env.num_envs, env.num_obs, env.num_actions, self.device)
         self.callbacks: list[Callback] = list(callbacks)

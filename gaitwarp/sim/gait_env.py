@@ -28,7 +28,7 @@ from ..learn.policy_io import load_muscle_network, load_policy
 from ..learn.ppo import ActorCritic, SignedPermutation, VecEnv
 from ..learn.samplers import ConditionSampler
 from .builder import build_model
-from .conditions import Conditions
+from .conditions import FIELDS, Conditions
 from .balance import TUNED_GAINS, BalanceFeedback
 from .muscle_control import MuscleNetworkController
 from .reference_motion import ReferenceMotion, leg_scale, mirror_body_map, mirror_joint_q
@@ -249,12 +249,10 @@ class GaitEnv(VecEnv):
 
         # Joint coordinates without the root's 7 (= DoFs without the root's 6): a signed permutation.
         coordinate_count = self.msm.dof_count + 1
-        images = mirror_joint_q(spec, np.eye(coordinate_count))[7:, 7:]  # row k: the image of unit vector k
-        source, target = np.nonzero(images)
-        coordinate = torch.empty(coordinate_count - 7, dtype=torch.long)
-        coordinate_sign = torch.empty(coordinate_count - 7)
-        coordinate[target] = torch.as_tensor(source)
-        coordinate_sign[target] = torch.as_tensor(images[source, target], dtype=torch.float32)
+        matrix = mirror_joint_q(spec, np.eye(coordinate_count))[7:, 7:].T  # row j: output j's signed source
+        source = np.abs(matrix).argmax(1)
+        coordinate = SignedPermutation(torch.as_tensor(source),
+                                       torch.as_tensor(matrix[np.arange(len(source)), source], dtype=torch.float32))
         # Body frames: the mirror image of body m's rotation R is S R S C_b, where C_b = S R_m0^T S R_b0 (zero
         # pose) turns the mirror body's reflected frame into this body's (diag(1, -1, -1) for the sided bodies,
         # whose frames are turned half a revolution about x in the file). The 6-D block holds R's first two columns.
@@ -267,21 +265,19 @@ class GaitEnv(VecEnv):
         rotation_sign = (s[None, :, None] * s[None, None, :2] * frame_sign[:, None, :2]).flatten()
         rotation = per_body(torch.ones(6))[0], rotation_sign
         blocks = [per_body(s), rotation, per_body(s), per_body(-s),
-                  (torch.tensor([0, 1]), torch.tensor([-1.0, -1.0])), (coordinate, coordinate_sign)]
-        names = self.msm.condition_layout.column_names
-        for f in ("gait", "skeleton", "torsion", "muscle_length", "muscle_force"):
-            columns = names[f]
-            if f in self._muscle_columns:
-                columns = [columns[int(c)] for c in self._muscle_columns[f].cpu()]
-            image = torch.tensor([columns.index(mirror_name(n, columns)) for n in columns])
-            unpaired = [n for n, i in zip(columns, image.tolist()) if columns[i] == n and mirror_name(n, names[f]) != n]
+                  (torch.tensor([0, 1]), torch.tensor([-1.0, -1.0])), (coordinate.index, coordinate.sign)]
+        for f in FIELDS:
+            names = self.msm.condition_layout.column_names[f]
+            image = [names.index(mirror_name(n, names)) for n in names]
             lo, hi = self._condition_lo[f].cpu(), self._condition_hi[f].cpu()
-            if f in self._muscle_columns:
-                lo, hi = lo[self._muscle_columns[f].cpu()], hi[self._muscle_columns[f].cpu()]
+            # The observed columns (the conditioned muscles of the muscle fields), each read from its image's.
+            kept = self._muscle_columns[f].tolist() if f in self._muscle_columns else list(range(len(names)))
+            position = {c: i for i, c in enumerate(kept)}
+            unpaired = [names[c] for c in kept if image[c] not in position]
             if unpaired or not (torch.equal(lo[image], lo) and torch.equal(hi[image], hi)):
-                raise ValueError(f"condition field {f!r} is not left/right symmetric (columns without their "
-                                 f"counterpart: {unpaired[:5]}, or other bounds for the two sides)")
-            blocks.append((image, torch.ones(len(columns))))
+                raise ValueError(f"condition field {f!r} is not left/right symmetric (observed columns without "
+                                 f"their counterpart: {unpaired[:5]}, or other bounds for the two sides)")
+            blocks.append((torch.tensor([position[image[c]] for c in kept]), torch.ones(len(kept))))
         index, sign, start = [], [], 0
         for block_index, block_sign in blocks:
             index.append(block_index + start)
@@ -290,11 +286,11 @@ class GaitEnv(VecEnv):
         if start != self.num_obs:
             raise RuntimeError(f"mirror_maps covers {start} observation entries of {self.num_obs}")
         observation = SignedPermutation(torch.cat(index), torch.cat(sign).float())
-        action = SignedPermutation(torch.cat([coordinate, torch.tensor([coordinate.shape[0]])]),
-                                   torch.cat([coordinate_sign, torch.ones(1)]))
+        action = SignedPermutation(torch.cat([coordinate.index, torch.tensor([len(source)])]),
+                                   torch.cat([coordinate.sign, torch.ones(1)]))
         phase = torch.linspace(0.0, 1.0, 21, device=self.device)[:-1]
         now, later = (self.reference.pose(p)[0][:, 7:].cpu() for p in (phase, phase + 0.5))
-        asymmetry = (later - now[:, coordinate] * coordinate_sign).abs().max()
+        asymmetry = (later - coordinate(now)).abs().max()
         if asymmetry > 1e-3:
             raise ValueError(f"the reference cycle half a cycle on is not its own mirror image (off by up to "
                              f"{float(asymmetry):.3g} rad): build it with ReferenceMotion.from_bvh(symmetric=True)")
