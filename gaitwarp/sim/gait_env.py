@@ -31,7 +31,7 @@ from .builder import build_model
 from .conditions import FIELDS, Conditions
 from .balance import TUNED_GAINS, BalanceFeedback
 from .muscle_control import MuscleNetworkController
-from .reference_motion import ReferenceMotion, leg_scale, mirror_body_map, mirror_joint_q
+from .reference_motion import ReferenceMotion, leg_scale, mirror_body_map, mirror_joint_q, mirror_name
 from .rotations import torch_heading, torch_quat_rotate, torch_quat_to_matrix, torch_to_heading_frame
 from .simulator import Simulator, SimulatorConfig
 from .spec import MusculoskeletonSpec
@@ -499,16 +499,6 @@ class GaitEnv(VecEnv):
         self.sim.set_conditions(conditions.to(self.device), ids)
         self._restart(mask)
         return mask
-
-
-def mirror_name(name: str, names: list[str]) -> str:
-    """The left/right counterpart of a body or muscle name among ``names`` (``FemurL`` <-> ``FemurR``,
-    ``L_Soleus`` <-> ``R_Soleus``), or the name itself for one on the midline."""
-    for image in (name[:-1] + {"L": "R", "R": "L"}.get(name[-1:], name[-1:]),
-                  {"L_": "R_", "R_": "L_"}.get(name[:2], name[:2]) + name[2:]):
-        if image != name and image in names:
-            return image
-    return name
 
 
 def fallen_agents(sim: Simulator, config: GaitEnvConfig) -> torch.Tensor:

@@ -222,17 +222,24 @@ def _coord_count(spec: MusculoskeletonSpec) -> int:
     return int(spec.dof_count + 1)
 
 
+def mirror_name(name: str, names: list[str]) -> str:
+    """The left/right counterpart of a body or muscle name among ``names`` (``FemurL`` <-> ``FemurR``,
+    ``L_Soleus`` <-> ``R_Soleus``), or the name itself for one on the midline."""
+    for image in (name[:-1] + {"L": "R", "R": "L"}.get(name[-1:], name[-1:]),
+                  {"L_": "R_", "R_": "L_"}.get(name[:2], name[:2]) + name[2:]):
+        if image != name and image in names:
+            return image
+    return name
+
+
 def mirror_body_map(spec: MusculoskeletonSpec) -> np.ndarray:
-    """Index of each body's mirror image (left <-> right by the names' trailing R/L), [B], int.
+    """Index of each body's mirror image (left <-> right by :func:`mirror_name`), [B], int.
 
     Raises ``ValueError`` if a mirrored pair's joint origins are not reflections of each other (x -> -x)
     within 1 mm, or a self-mirrored body's joint is off the midline.
     """
-    out = np.arange(spec.body_count)
-    for b, name in enumerate(spec.body_name):
-        for a, c in (("R", "L"), ("L", "R")):
-            if name.endswith(a) and name[:-1] + c in spec.body_name:
-                out[b] = spec.body_index(name[:-1] + c)
+    names = list(spec.body_name)
+    out = np.array([names.index(mirror_name(name, names)) for name in names])
     reflected = spec.joint_position[out] @ MIRROR
     bad = np.flatnonzero(np.linalg.norm(reflected - spec.joint_position, axis=1) > 1e-3)
     if bad.size:
