@@ -6,6 +6,8 @@
 Rolls out the deterministic policy for
   healthy   all ratios 1, stride and cadence on a 3 x 3 grid over [0.75, 1.25] (``--agents`` per cell)
   full      anatomies sampled uniformly over the full condition range, stride and cadence too
+  trained   anatomies drawn as the policy's training drew them at the curriculum level it reached, on the
+            healthy grid of stride and cadence (``trained_range``: the bodies it has seen)
 for ``--seconds`` of simulated time each, and writes ``reports/policy_eval.json`` (fall rates, mean time
 to the first fall with agents that never fall counted at ``--seconds``, relative speed error of the agents
 that did not fall, relative stride-length and cycle-duration (cadence) errors of the strides the healthy
@@ -17,6 +19,7 @@ ankle angles while upright) and ``reports/policy_joint_angles.png``.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime
 import json
 import os
@@ -31,10 +34,12 @@ sys.path.insert(0, REPO)
 
 from gaitwarp.gait.angles import SAGITTAL, band_fraction, phase_binned_angles, plot_sagittal  # noqa: E402
 from gaitwarp.gait.strides import measure_strides  # noqa: E402
+from gaitwarp.learn.checkpoint import load_checkpoint  # noqa: E402
 from gaitwarp.learn.ppo import ActorCritic  # noqa: E402
 from gaitwarp.learn.samplers import ConditionSampler  # noqa: E402
 from gaitwarp.sim.conditions import ConditionLayout, Conditions  # noqa: E402
-from gaitwarp.sim.gait_env import FOOT_BODIES, GaitEnv, policy_environment, steps_to_first_fall  # noqa: E402
+from gaitwarp.sim.gait_env import (FOOT_BODIES, GaitEnv, policy_environment, steps_to_first_fall,  # noqa: E402
+                                   trained_env_options)
 from gaitwarp.sim.reference_motion import ReferenceMotion  # noqa: E402
 from gaitwarp.sim.usd_asset import load_usd_asset  # noqa: E402
 
@@ -73,6 +78,12 @@ def rollout(env: GaitEnv, policy: ActorCritic, seconds: float):
     mean_activation = float(activation_sum / upright_steps.clamp(min=1))
     return (fallen, time_to_fall, ((forward - start) / seconds).cpu().numpy(), mean_activation, phases, joint_q,
             upright, {side: np.stack(v, 1) for side, v in heels.items()})
+
+
+def _speed_rel_error(speed: np.ndarray, target: np.ndarray, fallen: np.ndarray) -> float | None:
+    """Mean relative error of the forward speed [m/s] of the agents that did not fall [A] (None if all fell)."""
+    ok = ~fallen
+    return float(np.mean(np.abs(speed[ok] - target[ok]) / target[ok])) if ok.any() else None
 
 
 def stride_errors(env: GaitEnv, reference: ReferenceMotion, joint_q: list[np.ndarray], upright: list[np.ndarray],
@@ -139,6 +150,15 @@ def main(argv=None):
     full = sampler.sample(count, torch.Generator(device=torch_device).manual_seed(7), level=1.0)
     env_full, _ = policy_environment(args.policy, spec, reference, full, sampler, device=device.alias)
     fallen_f, fall_time_f = rollout(env_full, policy, args.seconds)[:2]
+    # Anatomies as the policy's training drew them at the level it reached, on the same grid: how far it
+    # walks the bodies it has seen, against the healthy body and the full range that the targets ask for.
+    payload = load_checkpoint(args.policy, map_location="cpu")
+    trained_level = float(payload.get("curriculum_level", 1.0))
+    per_agent = trained_env_options(payload)["curriculum_per_agent"]
+    trained = dataclasses.replace(sampler.sample(count, torch.Generator(device=torch_device).manual_seed(11),
+                                                 level=trained_level, level_per_agent=per_agent), gait=grid.clone())
+    env_trained, _ = policy_environment(args.policy, spec, reference, trained, sampler, device=device.alias)
+    fallen_t, fall_time_t, speed_t = rollout(env_trained, policy, args.seconds)[:3]
 
     # Joint angles of the healthy gait (stride = cadence = 1) up to each agent's first fall (a fallen agent
     # restarts), binned by phase into 51 points; a point no upright sample reached is NaN: outside the band.
@@ -150,8 +170,7 @@ def main(argv=None):
     report_angles = {joint: curve.tolist() for joint, curve in curves.items()}
     fractions = {joint: band_fraction(curve, joint) for joint, curve in curves.items()}
     fractions["mean"] = float(np.mean([fractions[j] for j in SAGITTAL]))
-    ok = ~fallen_h
-    speed_error = float(np.mean(np.abs(speed_h[ok] - target_h[ok]) / target_h[ok])) if ok.any() else None
+    speed_error = _speed_rel_error(speed_h, target_h, fallen_h)
     report = {
         "date": datetime.date.today().isoformat(),
         "checkpoint": os.path.relpath(os.path.abspath(args.policy), REPO),
@@ -165,6 +184,10 @@ def main(argv=None):
         "normative_band_fraction": fractions,
         "healthy_joint_angles_deg": report_angles,
         "mean_activation": activation_h,  # healthy agents, over their steps before the first fall
+        "trained_range": {"curriculum_level": trained_level, "level_per_agent": per_agent,
+                          "fall_rate": float(fallen_t.mean()), "mean_time_to_fall_s": float(fall_time_t.mean()),
+                          "speed_rel_error": _speed_rel_error(speed_t, env_trained.target_speed().cpu().numpy(),
+                                                              fallen_t)},
     }
     os.makedirs(args.out, exist_ok=True)
     path = os.path.join(args.out, "policy_eval.json")

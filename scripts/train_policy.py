@@ -110,6 +110,11 @@ def env_config_from(options: list[str], base: dict | None = None) -> GaitEnvConf
         if key not in names or not value:
             raise SystemExit(f"--env {option!r}: expected KEY=VALUE with KEY one of {names}")
         kind = type(getattr(defaults, key))
+        if kind is bool:  # bool("0") would be True
+            if value.lower() not in ("0", "1", "false", "true"):
+                raise SystemExit(f"--env {option!r}: {key} takes 0, 1, false or true")
+            values[key] = value.lower() in ("1", "true")
+            continue
         try:
             values[key] = kind(value)
         except ValueError:

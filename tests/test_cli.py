@@ -175,6 +175,10 @@ def test_train_then_evaluate_from_the_command_line(tmp_path, capsys):
     assert report["stride_rel_error"] is None and report["cadence_rel_error"] is None
     assert report["strides_before_first_fall"]["strides"] == 0 and len(report["strides_before_first_fall"]["grid"]) == 9
     assert 0.0 < report["mean_activation"] < 1.0  # over the healthy agents' upright steps
+    trained = report["trained_range"]  # this run's export records per-agent draws at its level
+    assert trained["level_per_agent"] is True
+    assert trained["curriculum_level"] == load_checkpoint(str(run / "policy.pt"))["curriculum_level"]
+    assert 0.0 <= trained["fall_rate"] <= 1.0 and 0.0 < trained["mean_time_to_fall_s"] <= 0.2 + 1e-6
 
 
 def test_diagnose_policy_compares_the_shipped_policy_with_zero_residuals(capsys):
@@ -184,10 +188,11 @@ def test_diagnose_policy_compares_the_shipped_policy_with_zero_residuals(capsys)
                  "--balance-feedback", "1"])
     out = capsys.readouterr().out
     report = json.loads(out[out.index("{"):out.rindex("}") + 1])
-    for key in ("policy_mean_upright_s", "zero_residuals_mean_upright_s", "ideal_pd_mean_upright_s"):
+    for key in ("policy_mean_upright_s", "zero_residuals_mean_upright_s", "trained_anatomies_mean_upright_s",
+                "ideal_pd_mean_upright_s"):
         assert 0.0 <= report[key] <= 0.2 + 1e-6
     assert report["balance_feedback"] == 1.0
-    for key in ("policy_falls", "zero_residuals_falls"):  # every agent counted once
+    for key in ("policy_falls", "zero_residuals_falls", "trained_anatomies_falls"):  # every agent counted once
         assert set(report[key]) == {"forward", "backward", "sideways", "upright"} and sum(report[key].values()) == 2
     assert report["mean_abs_action"] > 0.0
     assert 0.0 <= report["training_episodes_falls_per_agent_s"] <= 30.0  # at most every agent every step
@@ -217,6 +222,21 @@ def test_resume_reads_env_options_newer_than_the_checkpoint_as_defaults():
     options.load_state_dict(older)  # a checkpoint written before the option existed
     with pytest.raises(SystemExit, match="balance_feedback"):
         module._EnvOptions(GaitEnvConfig(balance_feedback=1.0)).load_state_dict(older)
+
+
+def test_env_options_parse_booleans_and_policies_from_before_the_per_agent_curriculum():
+    from gaitwarp.sim.gait_env import trained_env_options
+
+    module = load_script("train_policy")
+    assert module.env_config_from(["curriculum_per_agent=0"]).curriculum_per_agent is False
+    assert module.env_config_from(["curriculum_per_agent=true"]).curriculum_per_agent is True
+    with pytest.raises(SystemExit, match="curriculum_per_agent takes 0, 1, false or true"):
+        module.env_config_from(["curriculum_per_agent=yes"])
+    # An export without the option was trained at one level for all agents; a new run defaults to per agent.
+    assert trained_env_options({"env_config": {"alive_reward": 0.2}}) == {"curriculum_per_agent": False,
+                                                                           "alive_reward": 0.2}
+    assert trained_env_options({"env_config": {"curriculum_per_agent": True}})["curriculum_per_agent"] is True
+    assert module.env_config_from([], {"alive_reward": 0.2}).curriculum_per_agent is True
 
 
 def test_gated_curriculum_widens_only_in_iterations_with_few_falls():

@@ -48,3 +48,30 @@ def test_curriculum_blends_from_healthy(layout):
     torch.testing.assert_close(half.torsion, 0.5 * full.torsion)
     with pytest.raises(ValueError, match=r"curriculum level must be in \[0, 1\], got 1.5"):
         s.sample(1, level=1.5)
+
+
+def _blend_per_agent(c, layout):
+    """Each agent's anatomy blend toward its draw, estimated from its conditioned muscle lengths [agents]: their
+    mean shortening relative to the range is blend x mean(u) with u uniform, so 2 x it is about the blend."""
+    conditioned = torch.as_tensor(layout.muscle_length_conditioned)
+    lo = torch.as_tensor(layout.lower["muscle_length"], dtype=torch.float32)[conditioned]
+    return 2.0 * ((1.0 - c.muscle_length[:, conditioned]) / (1.0 - lo)).mean(1)
+
+
+def test_one_level_for_all_leaves_healthy_bodies_out(layout):
+    # The fact behind level_per_agent: with over a hundred conditions, every body drawn sits near the level.
+    c = ConditionSampler(layout).sample(500, torch.Generator().manual_seed(4), level=0.3)
+    blend = _blend_per_agent(c, layout)
+    assert float(blend.min()) > 0.22 and float(blend.max()) < 0.38
+
+
+def test_level_per_agent_spans_healthy_to_the_level(layout):
+    s = ConditionSampler(layout)
+    c = s.sample(500, torch.Generator().manual_seed(4), level=0.3, level_per_agent=True)
+    c.validate(layout)
+    blend = _blend_per_agent(c, layout)
+    assert float(blend.min()) < 0.01 and 0.26 < float(blend.max()) < 0.36
+    assert abs(float(blend.mean()) - 0.15) < 0.02  # uniform in [0, 0.3]
+    full = s.sample(500, torch.Generator().manual_seed(4), level=1.0, level_per_agent=True)
+    assert float(_blend_per_agent(full, layout).max()) > 0.95
+    assert torch.all(s.sample(50, torch.Generator().manual_seed(4), level=0.0, level_per_agent=True).skeleton == 1.0)

@@ -3,7 +3,8 @@
 Bidirectional GaitNet samples anatomies either uniformly in their ranges or on the "grid": each
 condition at its minimum or maximum plus a little noise, which covers severe pathologies better
 (paper, Table 1). A curriculum ``level`` in [0, 1] blends the anatomy from healthy (0) to the sampled
-value (1); the gait conditions (stride, cadence) are always sampled over their whole range.
+value (1), for every agent alike or, with ``level_per_agent``, at each agent's own level drawn uniformly in
+[0, ``level``]; the gait conditions (stride, cadence) are always sampled over their whole range.
 """
 
 from __future__ import annotations
@@ -44,10 +45,20 @@ class ConditionSampler:
         healthy = Conditions.healthy(layout, 1, self.device)
         self._healthy = {f: getattr(healthy, f)[0] for f in FIELDS}
 
-    def sample(self, count: int, generator: torch.Generator | None = None, *, level: float = 1.0) -> Conditions:
-        """``count`` conditions; the anatomy at curriculum ``level`` (0 healthy, 1 the full range)."""
+    def sample(self, count: int, generator: torch.Generator | None = None, *, level: float = 1.0,
+               level_per_agent: bool = False) -> Conditions:
+        """``count`` conditions; the anatomy at curriculum ``level`` (0 healthy, 1 the full range), or with
+        ``level_per_agent`` at each agent's own level, uniform in [0, ``level``].
+
+        Per agent, the healthy end stays in every draw. At one level for all, the hundreds of anatomy
+        conditions of each agent average out near the same blend, so once the level is above 0 a healthy
+        body (every condition at its healthy value at once) lies far from every body drawn, though each of
+        its conditions alone lies within the drawn spread (reports/policy_training.md, Session 22)."""
         if not 0.0 <= level <= 1.0:
             raise ValueError(f"curriculum level must be in [0, 1], got {level}")
+        blend = torch.full((count, 1), level, device=self.device)
+        if level_per_agent:
+            blend = level * torch.rand((count, 1), generator=generator, device=self.device)
         out = {}
         for f in FIELDS:
             lo, hi = self._lower[f], self._upper[f]
@@ -57,7 +68,7 @@ class ConditionSampler:
                 noise = self.grid_noise * u
                 u = torch.where(corner, noise, 1.0 - noise)
             value = lo + u * (hi - lo)
-            if f in ANATOMY_FIELDS and level != 1.0:
-                value = self._healthy[f] + level * (value - self._healthy[f])
+            if f in ANATOMY_FIELDS and (level_per_agent or level != 1.0):
+                value = self._healthy[f] + blend * (value - self._healthy[f])
             out[f] = value
         return Conditions(**out)

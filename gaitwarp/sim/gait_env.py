@@ -65,6 +65,10 @@ class GaitEnvConfig:
     """A fall: head lower than this x its standing height."""
     recondition_interval: int = 32
     """Control steps between rounds that give ended agents new anatomies."""
+    curriculum_per_agent: bool = True
+    """Draw each new anatomy at its own curriculum level, uniform in [0, ``curriculum_level``], so that
+    healthy bodies stay among the training's (:meth:`ConditionSampler.sample`'s ``level_per_agent``); False:
+    every agent at ``curriculum_level`` (policies trained before Session 22)."""
     velocity_window: float = 1.0
     """Time constant [s] of the running average of forward velocity that the velocity reward reads."""
     head_acceleration_weight: float = 0.02
@@ -127,7 +131,8 @@ class GaitEnv(VecEnv):
         self.curriculum_level = curriculum_level
         """Anatomy curriculum in [0, 1] for newly sampled conditions (the trainer raises it)."""
         if conditions is None:
-            conditions = sampler.sample(num_envs, self.generator, level=self.curriculum_level)
+            conditions = sampler.sample(num_envs, self.generator, level=self.curriculum_level,
+                                        level_per_agent=self.config.curriculum_per_agent)
         self.msm = build_model(spec, num_envs, device=device, conditions=conditions)
         self.sim = Simulator(self.msm, sim_config)
         self.device = self.generator_device
@@ -495,7 +500,8 @@ class GaitEnv(VecEnv):
         ids = torch.nonzero(mask).flatten()
         if ids.numel() == 0:
             return mask
-        conditions = self.sampler.sample(ids.numel(), self.generator, level=self.curriculum_level)
+        conditions = self.sampler.sample(ids.numel(), self.generator, level=self.curriculum_level,
+                                         level_per_agent=self.config.curriculum_per_agent)
         self.sim.set_conditions(conditions.to(self.device), ids)
         self._restart(mask)
         return mask
@@ -515,6 +521,12 @@ def fallen_agents(sim: Simulator, config: GaitEnvConfig) -> torch.Tensor:
     return low | (sim.torch("diverged") != 0) | ~torch.isfinite(body_q).all(dim=(1, 2))
 
 
+def trained_env_options(payload: dict) -> dict:
+    """The :class:`GaitEnvConfig` options an exported policy (its loaded payload) was trained with."""
+    # Exports from before the option drew every agent at the curriculum level.
+    return {"curriculum_per_agent": False, **payload.get("env_config", {})}
+
+
 def policy_environment(policy_path: str, spec: MusculoskeletonSpec, reference: ReferenceMotion, conditions: Conditions,
                        sampler: ConditionSampler, *, device: str | None = None, seed: int = 1, as_trained: bool = False,
                        env_options: dict | None = None) -> tuple[GaitEnv, ActorCritic]:
@@ -528,7 +540,7 @@ def policy_environment(policy_path: str, spec: MusculoskeletonSpec, reference: R
     """
     payload = load_checkpoint(policy_path, map_location="cpu")
     torch_device = wp.device_to_torch(wp.get_device(device))
-    config = payload.get("env_config", {})
+    config = trained_env_options(payload)
     if not as_trained:
         # The options the policy was trained with, but episodes that neither time out nor change anatomy.
         config = {**config, "horizon": 10 ** 9, "recondition_interval": 10 ** 9}
