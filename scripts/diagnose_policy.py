@@ -4,20 +4,20 @@ network either way), and the size of its actions.
     python scripts/diagnose_policy.py --policy assets/policy/policy.pt --device cpu --agents 24 --seconds 2
 
 Healthy agents start from random phases of the reference cycle; each runs until its first fall or
-``--seconds``. A policy that has learned to balance keeps agents up much longer than zero residuals
-(the PD targets then follow the reference cycle exactly); one that has not yet uses small actions
-(|action| x residual_scale is the residual in rad). The policy also runs, from the same starts, on
-anatomies drawn as the training drew them at the export's curriculum level (``trained_anatomies``, still
-at stride = cadence = 1): it keeps those up but not the healthy ones when the training never drew a body
-near healthy (Session 22 of reports/policy_training.md). It also replays the training's own episodes
-(conditions drawn at the export's curriculum level, all strides and cadences, sampled actions,
-re-conditioning rounds; 2 x ``--agents`` agents for 2 x ``--seconds``) and reports their falls per agent
-and second, the ``episode/falls_per_agent_s`` of the training log. As a yardstick for the muscles it also tracks the
-reference cycle with ideal joint torques (Newton's implicit PD actuators at the skeleton file's kp, no
-muscles, no policy) from the same kind of start. And it tells which way the agents fall: forward,
-backward or sideways, by where the head lies from the midpoint of the ankles (heading frame) at each
-agent's last control step upright. ``--balance-feedback`` runs the policy and the zero residuals with
-that multiple of the tuned balance feedback instead of the policy's own. Prints one JSON object.
+``--seconds``. A policy that has learned to balance keeps agents up much longer than zero residuals (the PD
+targets then follow the reference cycle exactly); one that has not yet uses small actions (|action| x
+residual_scale is the residual in rad). The policy also runs, from the same starts, on anatomies drawn as the
+training drew them, up to the export's curriculum level (``trained_anatomies``, still at stride = cadence =
+1): it keeps those up but not the healthy ones when the training never drew a body near healthy (Session 22 of
+reports/policy_training.md). It also replays the training's own episodes (conditions drawn as the training
+drew them, all strides and cadences, sampled actions, re-conditioning rounds; 2 x ``--agents`` agents for 2 x
+``--seconds``) and reports their falls per agent and second, the ``episode/falls_per_agent_s`` of the training
+log. As a yardstick for the muscles it also tracks the reference cycle with ideal joint torques (Newton's
+implicit PD actuators at the skeleton file's kp, no muscles, no policy) from the same kind of start. And it
+tells which way the agents fall: forward, backward or sideways, by where the head lies from the midpoint of
+the ankles (heading frame) at each agent's last control step upright. ``--balance-feedback`` runs the policy
+and the zero residuals with that multiple of the tuned balance feedback instead of the policy's own. Prints
+one JSON object.
 """
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ from gaitwarp.learn.checkpoint import load_checkpoint  # noqa: E402
 from gaitwarp.learn.samplers import ConditionSampler  # noqa: E402
 from gaitwarp.sim.conditions import ConditionLayout, Conditions  # noqa: E402
 from gaitwarp.sim.gait_env import (FOOT_BODIES, HEAD_BODY, ideal_pd_steps_to_first_fall, policy_environment,  # noqa: E402
-                                   steps_to_first_fall, trained_env_options)
+                                   steps_to_first_fall, trained_conditions)
 from gaitwarp.sim.reference_motion import ReferenceMotion  # noqa: E402
 from gaitwarp.sim.rotations import torch_heading, torch_to_heading_frame  # noqa: E402
 from gaitwarp.sim.usd_asset import load_usd_asset  # noqa: E402
@@ -89,10 +89,8 @@ def training_falls_per_agent_s(policy_path: str, spec, reference, layout, agents
     """Falls per agent and second in the training's episodes of the policy (sampled actions, seeded)."""
     torch_device = wp.device_to_torch(wp.get_device(device))
     sampler = ConditionSampler(layout, device=torch_device)
-    payload = load_checkpoint(policy_path, map_location="cpu")
-    conditions = sampler.sample(agents, torch.Generator(device=torch_device).manual_seed(3),
-                                level=float(payload["curriculum_level"]),
-                                level_per_agent=trained_env_options(payload)["curriculum_per_agent"])
+    conditions = trained_conditions(load_checkpoint(policy_path, map_location="cpu"), sampler, agents,
+                                    torch.Generator(device=torch_device).manual_seed(3))
     env, policy = policy_environment(policy_path, spec, reference, conditions, sampler, device=device, as_trained=True)
     torch.manual_seed(0)
     obs, falls = env.reset(), []
@@ -123,11 +121,10 @@ def main(argv=None):
     sampler = ConditionSampler(layout, device=torch_device)
     healthy = Conditions.healthy(layout, args.agents, torch_device)
     payload = load_checkpoint(args.policy, map_location="cpu")
-    # Anatomies as the training drew them at the export's level, walking at stride = cadence = 1 as the
+    # Anatomies as the training drew them, up to the export's level, walking at stride = cadence = 1 as the
     # healthy ones: a policy that keeps these up but not the healthy ones has not seen healthy bodies.
-    trained = dataclasses.replace(sampler.sample(
-        args.agents, torch.Generator(device=torch_device).manual_seed(5), level=float(payload["curriculum_level"]),
-        level_per_agent=trained_env_options(payload)["curriculum_per_agent"]), gait=healthy.gait)
+    trained = dataclasses.replace(trained_conditions(payload, sampler, args.agents, torch.Generator(
+        device=torch_device).manual_seed(5)), gait=healthy.gait.clone())
     for name, conditions in (("policy", healthy), ("zero_residuals", healthy), ("trained_anatomies", trained)):
         # The same seed: all start from the same phases.
         env, policy = policy_environment(args.policy, spec, reference, conditions, sampler, device=args.device,

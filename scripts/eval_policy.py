@@ -39,7 +39,7 @@ from gaitwarp.learn.ppo import ActorCritic  # noqa: E402
 from gaitwarp.learn.samplers import ConditionSampler  # noqa: E402
 from gaitwarp.sim.conditions import ConditionLayout, Conditions  # noqa: E402
 from gaitwarp.sim.gait_env import (FOOT_BODIES, GaitEnv, policy_environment, steps_to_first_fall,  # noqa: E402
-                                   trained_env_options)
+                                   trained_conditions)
 from gaitwarp.sim.reference_motion import ReferenceMotion  # noqa: E402
 from gaitwarp.sim.usd_asset import load_usd_asset  # noqa: E402
 
@@ -153,10 +153,8 @@ def main(argv=None):
     # Anatomies as the policy's training drew them at the level it reached, on the same grid: how far it
     # walks the bodies it has seen, against the healthy body and the full range that the targets ask for.
     payload = load_checkpoint(args.policy, map_location="cpu")
-    trained_level = float(payload.get("curriculum_level", 1.0))
-    per_agent = trained_env_options(payload)["curriculum_per_agent"]
-    trained = dataclasses.replace(sampler.sample(count, torch.Generator(device=torch_device).manual_seed(11),
-                                                 level=trained_level, level_per_agent=per_agent), gait=grid.clone())
+    trained = dataclasses.replace(trained_conditions(payload, sampler, count, torch.Generator(
+        device=torch_device).manual_seed(11)), gait=grid.clone())
     env_trained, _ = policy_environment(args.policy, spec, reference, trained, sampler, device=device.alias)
     fallen_t, fall_time_t, speed_t = rollout(env_trained, policy, args.seconds)[:3]
 
@@ -184,7 +182,8 @@ def main(argv=None):
         "normative_band_fraction": fractions,
         "healthy_joint_angles_deg": report_angles,
         "mean_activation": activation_h,  # healthy agents, over their steps before the first fall
-        "trained_range": {"curriculum_level": trained_level, "level_per_agent": per_agent,
+        "trained_range": {"curriculum_level": env_trained.curriculum_level,
+                          "level_per_agent": env_trained.config.curriculum_per_agent,
                           "fall_rate": float(fallen_t.mean()), "mean_time_to_fall_s": float(fall_time_t.mean()),
                           "speed_rel_error": _speed_rel_error(speed_t, env_trained.target_speed().cpu().numpy(),
                                                               fallen_t)},

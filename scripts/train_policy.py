@@ -35,7 +35,7 @@ from gaitwarp.learn.muscle_training import MuscleNetworkTrainer, MuscleTrainingC
 from gaitwarp.learn.ppo import PPOConfig, Trainer, TrainerConfig  # noqa: E402
 from gaitwarp.learn.samplers import ConditionSampler, SamplingMode  # noqa: E402
 from gaitwarp.sim.conditions import ConditionLayout  # noqa: E402
-from gaitwarp.sim.gait_env import GaitEnv, GaitEnvConfig  # noqa: E402
+from gaitwarp.sim.gait_env import GaitEnv, GaitEnvConfig, trained_env_options  # noqa: E402
 from gaitwarp.sim.muscle_control import network_input_size  # noqa: E402
 from gaitwarp.sim.muscle_layout import compute_anchors, compute_moment_arm_layout  # noqa: E402
 from gaitwarp.sim.reference_motion import ReferenceMotion  # noqa: E402
@@ -95,8 +95,7 @@ class _EnvOptions:
         return dataclasses.asdict(self.config)
 
     def load_state_dict(self, state: dict) -> None:
-        # Options added since the checkpoint was written read as their defaults.
-        saved = dataclasses.asdict(GaitEnvConfig(**state))
+        saved = dataclasses.asdict(GaitEnvConfig(**trained_env_options(state)))
         _check_same("env options", saved, dataclasses.asdict(self.config), "pass the same --env options")
 
 
@@ -225,7 +224,8 @@ def main(argv=None):
     # defaults or from --init-from's.
     resumed = None if fresh else load_checkpoint(checkpoint, map_location="cpu")
     init = load_checkpoint(args.init_from, map_location="cpu") if fresh and args.init_from else None
-    env_config = env_config_from(args.env, resumed["extra"]["env_config"] if resumed
+    # A resumed run keeps what it did; a new run from a policy file takes its options, newer ones at defaults.
+    env_config = env_config_from(args.env, trained_env_options(resumed["extra"]["env_config"]) if resumed
                                  else init["env_config"] if init else None)
     env = GaitEnv(spec, args.envs, reference, network, sampler, device=args.device, config=env_config,
                   seed=args.seed, curriculum_level=0.0, assistance_level=args.assistance)

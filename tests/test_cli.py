@@ -232,10 +232,14 @@ def test_env_options_parse_booleans_and_policies_from_before_the_per_agent_curri
     assert module.env_config_from(["curriculum_per_agent=true"]).curriculum_per_agent is True
     with pytest.raises(SystemExit, match="curriculum_per_agent takes 0, 1, false or true"):
         module.env_config_from(["curriculum_per_agent=yes"])
-    # An export without the option was trained at one level for all agents; a new run defaults to per agent.
-    assert trained_env_options({"env_config": {"alive_reward": 0.2}}) == {"curriculum_per_agent": False,
-                                                                           "alive_reward": 0.2}
-    assert trained_env_options({"env_config": {"curriculum_per_agent": True}})["curriculum_per_agent"] is True
+    # A run recorded without the option drew every agent at one level: resumed, it still does (and asking
+    # for per-agent draws is an error); a new run from its policy file draws per agent.
+    assert trained_env_options({"alive_reward": 0.2}) == {"curriculum_per_agent": False, "alive_reward": 0.2}
+    assert trained_env_options({"curriculum_per_agent": True})["curriculum_per_agent"] is True
+    older = {"alive_reward": 0.2}
+    module._EnvOptions(module.env_config_from([], trained_env_options(older))).load_state_dict(older)
+    with pytest.raises(SystemExit, match="curriculum_per_agent"):
+        module._EnvOptions(module.env_config_from([], {"alive_reward": 0.2})).load_state_dict(older)
     assert module.env_config_from([], {"alive_reward": 0.2}).curriculum_per_agent is True
 
 

@@ -115,19 +115,19 @@ def test_reconditioning_round_touches_only_ended_agents(spec, reference):
     assert not bool(env._ended_since_round.any())
 
 
-def test_reconditioning_draws_each_anatomy_at_its_own_level(spec, reference):
-    torsion = {}
-    for per_agent in (False, True):
-        env = _env(spec, reference, n=64, curriculum_per_agent=per_agent)
-        env.curriculum_level = 0.5
+def test_first_and_reconditioned_anatomies_are_drawn_each_at_its_own_level(spec, reference):
+    layout = ConditionLayout.from_spec(spec)
+    net = MuscleCoordinationNetwork(network_input_size_for(spec), spec.muscle_count, hidden=(32, 32))
+    for per_agent, mean_abs_u_times_blend in ((False, 0.5 * 0.5), (True, 0.5 * 0.25)):
+        env = GaitEnv(spec, 64, reference, net, ConditionSampler(layout), device="cpu", seed=1,
+                      config=GaitEnvConfig(curriculum_per_agent=per_agent), curriculum_level=0.5)
+        first = env.msm.conditions.torsion.abs()
         env._ended_since_round[:] = True
         env._recondition_ended()
-        torsion[per_agent] = env.msm.conditions.torsion.abs()
-    # Torsion is uniform in [-0.55, 0.55] rad, blended toward 0: at one level |torsion| <= 0.5 x 0.55, and
-    # per agent as often nearer 0 as the blend is; the mean of |u| x blend halves (0.25 -> 0.125 x 0.55).
-    assert float(torsion[False].max()) <= 0.5 * 0.55 + 1e-6 and float(torsion[True].max()) <= 0.5 * 0.55 + 1e-6
-    assert float(torsion[False].mean()) == pytest.approx(0.25 * 0.55, rel=0.25)
-    assert float(torsion[True].mean()) == pytest.approx(0.125 * 0.55, rel=0.25)
+        # Torsion is u x 0.55 rad with u uniform in [-1, 1], blended toward 0: at one level 0.5 for all,
+        # E|torsion| = 0.5 x 0.5 x 0.55; per agent, blends uniform in [0, 0.5] halve it.
+        for torsion in (first, env.msm.conditions.torsion.abs()):
+            assert float(torsion.mean()) == pytest.approx(mean_abs_u_times_blend * 0.55, rel=0.25)
 
 
 def test_ppo_runs_end_to_end_on_the_gait_env(spec, reference, tmp_path):

@@ -50,15 +50,13 @@ class ConditionSampler:
         """``count`` conditions; the anatomy at curriculum ``level`` (0 healthy, 1 the full range), or with
         ``level_per_agent`` at each agent's own level, uniform in [0, ``level``].
 
-        Per agent, the healthy end stays in every draw. At one level for all, the hundreds of anatomy
+        Per agent, every batch drawn includes bodies near healthy. At one level for all, the hundreds of anatomy
         conditions of each agent average out near the same blend, so once the level is above 0 a healthy
         body (every condition at its healthy value at once) lies far from every body drawn, though each of
         its conditions alone lies within the drawn spread (reports/policy_training.md, Session 22)."""
         if not 0.0 <= level <= 1.0:
             raise ValueError(f"curriculum level must be in [0, 1], got {level}")
-        blend = torch.full((count, 1), level, device=self.device)
-        if level_per_agent:
-            blend = level * torch.rand((count, 1), generator=generator, device=self.device)
+        blend = level * torch.rand((count, 1), generator=generator, device=self.device) if level_per_agent else level
         out = {}
         for f in FIELDS:
             lo, hi = self._lower[f], self._upper[f]

@@ -67,7 +67,7 @@ class GaitEnvConfig:
     """Control steps between rounds that give ended agents new anatomies."""
     curriculum_per_agent: bool = True
     """Draw each new anatomy at its own curriculum level, uniform in [0, ``curriculum_level``], so that
-    healthy bodies stay among the training's (:meth:`ConditionSampler.sample`'s ``level_per_agent``); False:
+    every batch drawn includes bodies near healthy (:meth:`ConditionSampler.sample`'s ``level_per_agent``); False:
     every agent at ``curriculum_level`` (policies trained before Session 22)."""
     velocity_window: float = 1.0
     """Time constant [s] of the running average of forward velocity that the velocity reward reads."""
@@ -114,8 +114,10 @@ class GaitEnv(VecEnv):
         config: Options.
         sim_config: Simulator options.
         seed: Seed of the environment's own random numbers (phases, conditions).
-        conditions: The agents' first conditions; drawn from ``sampler`` at ``curriculum_level`` if None.
-        curriculum_level: Anatomy curriculum in [0, 1] of the conditions the sampler draws (0 healthy).
+        conditions: The agents' first conditions; drawn from ``sampler`` at ``curriculum_level`` (per agent
+            up to it, ``config.curriculum_per_agent``) if None.
+        curriculum_level: Anatomy curriculum in [0, 1] of the conditions the sampler draws (0 healthy; per
+            agent, the highest level drawn).
         assistance_level: Level in [0, 1] of the virtual assistance on the pelvis (0 none; the trainer lowers it).
     """
 
@@ -129,7 +131,8 @@ class GaitEnv(VecEnv):
         self.generator_device = wp.device_to_torch(wp.get_device(device))
         self.generator = torch.Generator(device=self.generator_device).manual_seed(seed)
         self.curriculum_level = curriculum_level
-        """Anatomy curriculum in [0, 1] for newly sampled conditions (the trainer raises it)."""
+        """Anatomy curriculum in [0, 1] for newly sampled conditions, per agent the highest level drawn (the
+        trainer raises it)."""
         if conditions is None:
             conditions = sampler.sample(num_envs, self.generator, level=self.curriculum_level,
                                         level_per_agent=self.config.curriculum_per_agent)
@@ -521,10 +524,21 @@ def fallen_agents(sim: Simulator, config: GaitEnvConfig) -> torch.Tensor:
     return low | (sim.torch("diverged") != 0) | ~torch.isfinite(body_q).all(dim=(1, 2))
 
 
-def trained_env_options(payload: dict) -> dict:
-    """The :class:`GaitEnvConfig` options an exported policy (its loaded payload) was trained with."""
-    # Exports from before the option drew every agent at the curriculum level.
-    return {"curriculum_per_agent": False, **payload.get("env_config", {})}
+def trained_env_options(env_config: dict) -> dict:
+    """The :class:`GaitEnvConfig` options a run was trained with, from the ``env_config`` its export or
+    checkpoint recorded: options added since read as their defaults, except those whose default changed
+    what a run did."""
+    # Runs from before the option drew every agent at the curriculum level.
+    return {"curriculum_per_agent": False, **env_config}
+
+
+def trained_conditions(payload: dict, sampler: ConditionSampler, count: int,
+                       generator: torch.Generator) -> Conditions:
+    """``count`` conditions drawn as an exported policy's (its loaded payload) training drew them at the
+    curriculum level it reached, at one level or per agent; the anatomy as the sampler's mode draws it (the
+    export does not record the training's)."""
+    return sampler.sample(count, generator, level=float(payload.get("curriculum_level", 1.0)),
+                          level_per_agent=trained_env_options(payload.get("env_config", {}))["curriculum_per_agent"])
 
 
 def policy_environment(policy_path: str, spec: MusculoskeletonSpec, reference: ReferenceMotion, conditions: Conditions,
@@ -540,7 +554,7 @@ def policy_environment(policy_path: str, spec: MusculoskeletonSpec, reference: R
     """
     payload = load_checkpoint(policy_path, map_location="cpu")
     torch_device = wp.device_to_torch(wp.get_device(device))
-    config = trained_env_options(payload)
+    config = trained_env_options(payload.get("env_config", {}))
     if not as_trained:
         # The options the policy was trained with, but episodes that neither time out nor change anatomy.
         config = {**config, "horizon": 10 ** 9, "recondition_interval": 10 ** 9}
