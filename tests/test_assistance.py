@@ -84,7 +84,7 @@ def test_assistance_keeps_walking_agents_up_and_spares_the_unassisted(spec, refe
     _, _, _, extras = env.step(zero)
     assert wp.to_torch(env._assistance["level"]).tolist() == [0.0, 1.0, 0.0, 1.0]
     assert set(extras["episode"]) >= {"falls_per_agent_s", "assisted_falls_per_agent_s", "unassisted_falls_per_agent_s"}
-    steps = 48
+    steps = 90  # 3 s: the unassisted ones fall before (1.6 s on average), the assisted stay up (6 s at level 1)
     count = steps_to_first_fall(env, obs, lambda o: zero, steps)
     assert count[1] == steps and count[3] == steps, count
     assert count[0] < steps and count[2] < steps, count
