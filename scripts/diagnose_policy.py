@@ -23,7 +23,6 @@ one JSON object.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import os
 import sys
@@ -123,8 +122,8 @@ def main(argv=None):
     payload = load_checkpoint(args.policy, map_location="cpu")
     # Anatomies as the training drew them, up to the export's level, walking at stride = cadence = 1 as the
     # healthy ones: a policy that keeps these up but not the healthy ones has not seen healthy bodies.
-    trained = dataclasses.replace(trained_conditions(payload, sampler, args.agents, torch.Generator(
-        device=torch_device).manual_seed(5)), gait=healthy.gait.clone())
+    trained = trained_conditions(payload, sampler, args.agents, torch.Generator(device=torch_device).manual_seed(5))
+    trained.gait[:] = healthy.gait
     for name, conditions in (("policy", healthy), ("zero_residuals", healthy), ("trained_anatomies", trained)):
         # The same seed: all start from the same phases.
         env, policy = policy_environment(args.policy, spec, reference, conditions, sampler, device=args.device,

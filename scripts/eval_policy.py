@@ -19,7 +19,6 @@ ankle angles while upright) and ``reports/policy_joint_angles.png``.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import datetime
 import json
 import os
@@ -153,8 +152,8 @@ def main(argv=None):
     # Anatomies as the policy's training drew them at the level it reached, on the same grid: how far it
     # walks the bodies it has seen, against the healthy body and the full range that the targets ask for.
     payload = load_checkpoint(args.policy, map_location="cpu")
-    trained = dataclasses.replace(trained_conditions(payload, sampler, count, torch.Generator(
-        device=torch_device).manual_seed(11)), gait=grid.clone())
+    trained = trained_conditions(payload, sampler, count, torch.Generator(device=torch_device).manual_seed(11))
+    trained.gait[:] = grid
     env_trained, _ = policy_environment(args.policy, spec, reference, trained, sampler, device=device.alias)
     fallen_t, fall_time_t, speed_t = rollout(env_trained, policy, args.seconds)[:3]
 

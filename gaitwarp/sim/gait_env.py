@@ -134,8 +134,7 @@ class GaitEnv(VecEnv):
         """Anatomy curriculum in [0, 1] for newly sampled conditions, per agent the highest level drawn (the
         trainer raises it)."""
         if conditions is None:
-            conditions = sampler.sample(num_envs, self.generator, level=self.curriculum_level,
-                                        level_per_agent=self.config.curriculum_per_agent)
+            conditions = self._draw_conditions(num_envs)
         self.msm = build_model(spec, num_envs, device=device, conditions=conditions)
         self.sim = Simulator(self.msm, sim_config)
         self.device = self.generator_device
@@ -495,6 +494,11 @@ class GaitEnv(VecEnv):
         self.controller.eval_network_input(self.sim)
         return wp.to_torch(self.controller.network_input).clone()
 
+    def _draw_conditions(self, count: int) -> Conditions:
+        """``count`` new conditions from the sampler at the curriculum level (per agent up to it, or all at it)."""
+        return self.sampler.sample(count, self.generator, level=self.curriculum_level,
+                                   level_per_agent=self.config.curriculum_per_agent)
+
     def _recondition_ended(self) -> torch.Tensor:
         """Gives the agents that ended since the last round new conditions and restarts them; returns their
         mask [A] (one host synchronisation: the number of agents to re-condition)."""
@@ -503,8 +507,7 @@ class GaitEnv(VecEnv):
         ids = torch.nonzero(mask).flatten()
         if ids.numel() == 0:
             return mask
-        conditions = self.sampler.sample(ids.numel(), self.generator, level=self.curriculum_level,
-                                         level_per_agent=self.config.curriculum_per_agent)
+        conditions = self._draw_conditions(ids.numel())
         self.sim.set_conditions(conditions.to(self.device), ids)
         self._restart(mask)
         return mask
@@ -537,8 +540,8 @@ def trained_conditions(payload: dict, sampler: ConditionSampler, count: int,
     """``count`` conditions drawn as an exported policy's (its loaded payload) training drew them at the
     curriculum level it reached, at one level or per agent; the anatomy as the sampler's mode draws it (the
     export does not record the training's)."""
-    return sampler.sample(count, generator, level=float(payload.get("curriculum_level", 1.0)),
-                          level_per_agent=trained_env_options(payload.get("env_config", {}))["curriculum_per_agent"])
+    per_agent = trained_env_options(payload.get("env_config", {}))["curriculum_per_agent"]
+    return sampler.sample(count, generator, level=float(payload.get("curriculum_level", 1.0)), level_per_agent=per_agent)
 
 
 def policy_environment(policy_path: str, spec: MusculoskeletonSpec, reference: ReferenceMotion, conditions: Conditions,
