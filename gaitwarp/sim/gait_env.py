@@ -541,7 +541,8 @@ def trained_conditions(payload: dict, sampler: ConditionSampler, count: int,
     curriculum level it reached, at one level or per agent; the anatomy as the sampler's mode draws it (the
     export does not record the training's)."""
     per_agent = trained_env_options(payload.get("env_config", {}))["curriculum_per_agent"]
-    return sampler.sample(count, generator, level=float(payload.get("curriculum_level", 1.0)), level_per_agent=per_agent)
+    return sampler.sample(count, generator, level=float(payload.get("curriculum_level", 1.0)),
+                          level_per_agent=per_agent)
 
 
 def policy_environment(policy_path: str, spec: MusculoskeletonSpec, reference: ReferenceMotion, conditions: Conditions,
