@@ -313,7 +313,7 @@ def _plot_activations(spec, activations: np.ndarray, phases: np.ndarray, path: s
 
 
 DEMO_WALK_SECONDS = 4.0
-"""Simulated time of the demo's walk with the shipped policy (about 30 s on 2 CPU cores)."""
+"""Simulated time of the demo's walk with the shipped policy (most of the demo's 80 s on 2 CPU cores)."""
 
 
 def _demo_walk(spec, gait, side: str, device) -> dict:
