@@ -13,7 +13,8 @@ to the first fall with agents that never fall counted at ``--seconds``, relative
 that did not fall, relative stride-length and cycle-duration (cadence) errors of the strides the healthy
 agents completed before their first fall (:mod:`gaitwarp.gait.strides`), per grid cell and overall, fraction
 of the healthy gait cycle inside the normative band of Schwartz et al. 2008 for the sagittal hip, knee and
-ankle angles while upright) and ``reports/policy_joint_angles.png``.
+ankle angles while upright; torch's CPU thread count, as the falls of marginal agents move with it) and
+``reports/policy_joint_angles.png``.
 """
 
 from __future__ import annotations
@@ -173,6 +174,9 @@ def main(argv=None):
         "checkpoint": os.path.relpath(os.path.abspath(args.policy), REPO),
         "command": "python scripts/eval_policy.py " + " ".join(argv if argv is not None else sys.argv[1:]),
         "device": device.alias, "seconds": args.seconds, "agents": count,
+        # Which marginal agents fall moves with the last bits of the policy's arithmetic, which the CPU thread
+        # count changes (reports/policy_training.md, Session 24): a rerun compares only at the same count.
+        "torch_threads": torch.get_num_threads(),
         "healthy_fall_rate": float(fallen_h.mean()), "full_range_fall_rate": float(fallen_f.mean()),
         "healthy_mean_time_to_fall_s": float(fall_time_h.mean()),
         "full_range_mean_time_to_fall_s": float(fall_time_f.mean()),

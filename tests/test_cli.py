@@ -170,6 +170,7 @@ def test_train_then_evaluate_from_the_command_line(tmp_path, capsys):
     report = json.loads((tmp_path / "reports" / "policy_eval.json").read_text())
     for key in ("healthy_fall_rate", "full_range_fall_rate", "speed_rel_error", "normative_band_fraction", "checkpoint"):
         assert key in report
+    assert report["torch_threads"] == torch.get_num_threads()
     assert set(report["normative_band_fraction"]) == {"hip", "knee", "ankle", "mean"}
     # 0.2 s holds no stride (two strikes of one foot are at least 0.5 s apart): no error, yet all 9 cells.
     assert report["stride_rel_error"] is None and report["cadence_rel_error"] is None
