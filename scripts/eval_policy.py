@@ -174,8 +174,7 @@ def main(argv=None):
         "checkpoint": os.path.relpath(os.path.abspath(args.policy), REPO),
         "command": "python scripts/eval_policy.py " + " ".join(argv if argv is not None else sys.argv[1:]),
         "device": device.alias, "seconds": args.seconds, "agents": count,
-        # Which marginal agents fall moves with the last bits of the policy's arithmetic, which the CPU thread
-        # count changes (reports/policy_training.md, Session 24): a rerun compares only at the same count.
+        # A rerun compares only at the same count (reports/policy_training.md, Session 24).
         "torch_threads": torch.get_num_threads(),
         "healthy_fall_rate": float(fallen_h.mean()), "full_range_fall_rate": float(fallen_f.mean()),
         "healthy_mean_time_to_fall_s": float(fall_time_h.mean()),
