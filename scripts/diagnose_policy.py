@@ -12,7 +12,7 @@ training drew them, up to the export's curriculum level (``trained_anatomies``, 
 reports/policy_training.md). It also replays the training's own episodes (conditions drawn as the training
 drew them, all strides and cadences, sampled actions, re-conditioning rounds; 2 x ``--agents`` agents for 2 x
 ``--seconds``) and reports their falls per agent and second, the ``episode/falls_per_agent_s`` of the training
-log. As a yardstick for the muscles it also tracks the reference cycle with ideal joint torques (Newton's
+log. As a yardstick for the muscles it also tracks the policy's reference cycle with ideal joint torques (Newton's
 implicit PD actuators at the skeleton file's kp, no muscles, no policy) from the same kind of start. And it
 tells which way the agents fall: forward, backward or sideways, by where the head lies from the midpoint of
 the ankles (heading frame) at each agent's last control step upright. ``--balance-feedback`` runs the policy
@@ -141,7 +141,7 @@ def main(argv=None):
     report["balance_feedback"] = env.config.balance_feedback
     phase = torch.rand(args.agents, generator=torch.Generator(device=torch_device).manual_seed(0), device=torch_device)
     report["ideal_pd_mean_upright_s"] = float(ideal_pd_steps_to_first_fall(
-        spec, reference, phase, steps, device=args.device).float().mean()) * env.control_dt
+        spec, env.reference, phase, steps, device=args.device).float().mean()) * env.control_dt
     report["training_episodes_falls_per_agent_s"] = training_falls_per_agent_s(
         args.policy, spec, reference, layout, 2 * args.agents, 2 * args.seconds, args.device)
     print(json.dumps(report, indent=1))

@@ -163,7 +163,8 @@ def main(argv=None):
     centre = ((grid[:, 0] == 1.0) & (grid[:, 1] == 1.0)).cpu().numpy()
     # Phase 0 of the reference cycle is not a heel strike: the clinical cycle starts at the right heel strike.
     mask = np.concatenate([centre & up for up in upright])
-    cycle_phase = (np.concatenate(phases)[mask] - reference.heel_strike_phase(spec, "R")) % 1.0
+    # The cycle the policy tracks (env.reference: the walk's, or its normative version).
+    cycle_phase = (np.concatenate(phases)[mask] - env.reference.heel_strike_phase(spec, "R")) % 1.0
     curves = phase_binned_angles(spec, np.concatenate(joint_q)[mask], cycle_phase, "R")
     report_angles = {joint: curve.tolist() for joint, curve in curves.items()}
     fractions = {joint: band_fraction(curve, joint) for joint, curve in curves.items()}

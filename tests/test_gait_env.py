@@ -8,6 +8,7 @@ import pytest
 import torch
 import warp as wp
 
+from gaitwarp.gait.angles import normative_reference
 from gaitwarp.learn.muscle_net import MuscleCoordinationNetwork
 from gaitwarp.learn.ppo import Trainer, TrainerConfig
 from gaitwarp.learn.samplers import ConditionSampler
@@ -67,6 +68,22 @@ def test_reward_is_maximal_on_the_reference_motion(spec, reference):
     env.average_velocity = env.target_speed() + 0.5
     lower = env.reward_terms()
     assert torch.all(lower["step"] < 0.99) and torch.all(lower["velocity"] < 0.2)
+
+
+def test_normative_reference_option_tracks_the_normative_cycle(spec, reference):
+    """``reference_sagittal="normative"``: the env's cycle (its targets, rewards and resets) is the normative
+    version of the walk it was given; the reward is maximal on it; an unknown value names the valid ones."""
+    env = _env(spec, reference, reference_sagittal="normative")
+    np.testing.assert_array_equal(env.reference.joint_q, normative_reference(spec, reference).joint_q)
+    env.reset()
+    q, qd = env._reference_pose()
+    env.sim.reset(None, joint_q=q, joint_qd=qd)
+    env.average_velocity = env.target_speed()
+    torch.testing.assert_close(env.reward_terms()["step"], torch.ones(3), atol=1e-5, rtol=0)
+    walk_q, _ = reference.pose(env.phase)
+    assert float((q[:, 7:] - walk_q[:, 7:]).abs().max()) > 0.2  # [rad]: not the walk's angles
+    with pytest.raises(ValueError, match=r"reference_sagittal: 'walk' is not one of \('bvh', 'normative'\)"):
+        _env(spec, reference, reference_sagittal="walk")
 
 
 def test_fall_terminates_and_restarts(spec, reference):

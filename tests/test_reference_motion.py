@@ -396,6 +396,18 @@ def test_toe_mapping_option(spec):
     assert toes.report.foot_clearance.min() > 0.0
 
 
+def test_with_coordinates_clamps_and_checks_the_shape(ref, spec):
+    q = ref.joint_q.copy()
+    knee = _coord(spec, "TibiaL")
+    q[:, knee] = 10.0  # [rad], past the knee's limit
+    other = ref.with_coordinates(spec, q)
+    np.testing.assert_allclose(other.joint_q[:, knee], spec.joint_upper[spec.body_index("TibiaL"), 0])
+    np.testing.assert_allclose(other.joint_qd[:, knee - 1], 0.0, atol=1e-12)  # a constant angle: no rate
+    assert ref.joint_q[0, knee] != other.joint_q[0, knee]  # the original is untouched
+    with pytest.raises(ValueError, match=r"joint_q must have the cycle's shape \(132, 57\), got \(131, 57\)"):
+        ref.with_coordinates(spec, q[1:])
+
+
 def test_bad_inputs(spec, tmp_path):
     with pytest.raises(ValueError, match="phase_count"):
         ReferenceMotion.from_bvh(spec, WALK, phase_count=2)

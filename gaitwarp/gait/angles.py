@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..sim.reference_motion import ReferenceMotion, body_transforms, foot_corners
 from ..sim.spec import MusculoskeletonSpec
 
 NORMATIVE_PATH = Path(__file__).resolve().parents[2] / "assets" / "data" / "normative_schwartz2008.json"
@@ -126,6 +127,34 @@ def band_fraction(curve: np.ndarray, joint: str) -> float:
     """Fraction of the cycle where a [51] curve lies inside the normative band."""
     _, lo, hi = normative_band(joint)
     return float(np.mean((curve >= lo) & (curve <= hi)))
+
+
+def normative_reference(spec: MusculoskeletonSpec, reference: ReferenceMotion, speed: str = "Free"
+                        ) -> ReferenceMotion:
+    """The reference cycle with the sagittal hip, knee and ankle angles of both legs set to the middle of the
+    normative band (Schwartz 2008, ``speed``), the rest of the pose the walk's.
+
+    Each leg's normative cycle starts at that leg's heel strike in ``reference`` (Zeni's rule,
+    :meth:`ReferenceMotion.heel_strike_phase`); the right leg's is half a cycle from the left's, so a
+    symmetric cycle stays symmetric. The changed legs would float or sink, so the root height is moved, phase
+    by phase, to put the lowest foot-box corner on the ground. The walk's own angles lie in the band for only
+    27 / 20 / 22 % (hip / knee / ankle) of the cycle, short of the 80 % a policy imitating it is asked for
+    (reports/policy_training.md, Session 8).
+    """
+    q = reference.joint_q.copy()
+    phase = np.arange(reference.phase_count) / reference.phase_count
+    heel_strike_left = reference.heel_strike_phase(spec, "L")
+    tilt = np.degrees(pelvis_zero_pose_tilt(spec))
+    for side, heel_strike in (("L", heel_strike_left), ("R", (heel_strike_left + 0.5) % 1.0)):
+        cycle = (phase - heel_strike) % 1.0
+        for joint, c in sagittal_coordinates(spec, side).items():
+            pct, lo, hi = normative_band(joint, speed)
+            clinical = np.interp(cycle, pct / 100.0, (lo + hi) / 2.0, period=1.0)
+            # Inverse of sagittal_angles: the sign is +-1, and the hip's clinical angle includes the pelvis tilt.
+            q[:, c] = np.radians(SAGITTAL[joint][1] * (clinical - (tilt if joint == "hip" else 0.0)))
+    lowest = foot_corners(spec, *body_transforms(spec, q))[..., 1].min(axis=(-2, -1))
+    q[:, 1] -= lowest
+    return reference.with_coordinates(spec, q)
 
 
 def plot_sagittal(curves: dict[str, dict[str, np.ndarray]], path: str | os.PathLike, title: str = "") -> None:

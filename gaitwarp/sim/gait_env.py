@@ -21,6 +21,7 @@ import numpy as np
 import torch
 import warp as wp
 
+from ..gait.angles import normative_reference
 from ..kernels import assistance
 from ..learn.checkpoint import load_checkpoint
 from ..learn.muscle_net import NETWORK_INPUT_SCALE, MuscleCoordinationNetwork
@@ -38,6 +39,8 @@ from .spec import MusculoskeletonSpec
 
 FOOT_BODIES = ("TalusR", "TalusL")
 HEAD_BODY = "Head"
+REFERENCE_SAGITTAL = ("bvh", "normative")
+"""Values of :attr:`GaitEnvConfig.reference_sagittal`."""
 
 
 @dataclasses.dataclass
@@ -69,6 +72,10 @@ class GaitEnvConfig:
     """Draw each new anatomy at its own curriculum level, uniform in [0, ``curriculum_level``], so that
     every batch drawn includes bodies near healthy (:meth:`ConditionSampler.sample`'s ``level_per_agent``); False:
     every agent at ``curriculum_level`` (policies trained before Session 22)."""
+    reference_sagittal: str = "bvh"
+    """The reference cycle's sagittal hip, knee and ankle angles: ``"bvh"``, the walk's (Generative GaitNet), or
+    ``"normative"``, the middle of the normative band (:func:`gaitwarp.gait.angles.normative_reference`; the
+    rest of the pose is the walk's)."""
     velocity_window: float = 1.0
     """Time constant [s] of the running average of forward velocity that the velocity reward reads."""
     head_acceleration_weight: float = 0.02
@@ -107,7 +114,9 @@ class GaitEnv(VecEnv):
     Args:
         spec: The reference model.
         num_envs: Number of agents.
-        reference: The reference cycle (:meth:`ReferenceMotion.from_bvh`).
+        reference: The reference cycle (:meth:`ReferenceMotion.from_bvh`); with ``config.reference_sagittal``
+            ``"normative"`` the env tracks :func:`gaitwarp.gait.angles.normative_reference` of it (``reference``
+            attribute).
         network: The muscle-coordination network the substeps run (trained elsewhere).
         sampler: Draws the anatomies and gait conditions of (re)started agents.
         device: Warp device.
@@ -127,6 +136,11 @@ class GaitEnv(VecEnv):
                  conditions: Conditions | None = None, curriculum_level: float = 1.0,
                  assistance_level: float = 0.0):
         self.config = config or GaitEnvConfig()
+        if self.config.reference_sagittal not in REFERENCE_SAGITTAL:
+            raise ValueError(f"GaitEnvConfig.reference_sagittal: {self.config.reference_sagittal!r} is not one of "
+                             f"{REFERENCE_SAGITTAL}")
+        if self.config.reference_sagittal == "normative":
+            reference = normative_reference(spec, reference)
         self.spec, self.reference, self.sampler = spec, reference, sampler
         self.generator_device = wp.device_to_torch(wp.get_device(device))
         self.generator = torch.Generator(device=self.generator_device).manual_seed(seed)

@@ -706,6 +706,19 @@ class ReferenceMotion:
             foot_clearance=corners[..., 1].min(axis=(-2, -1)), body_bvh=body_bvh)
         return cls(spec=spec, joint_q=samples, joint_qd=qd, stride_length=stride, cycle_duration_ref=T, report=report)
 
+    def with_coordinates(self, spec: MusculoskeletonSpec, joint_q: np.ndarray) -> ReferenceMotion:
+        """The same cycle (stride, duration) with other joint coordinates per phase sample, [P, C]: clamped to
+        the joint limits, its velocities (periodic central differences) and foot clearance recomputed."""
+        if joint_q.shape != self.joint_q.shape:
+            raise ValueError(f"joint_q must have the cycle's shape {self.joint_q.shape}, got {joint_q.shape}")
+        lo, hi = _limits(spec)
+        q = np.clip(joint_q, lo, hi)
+        corners = foot_corners(spec, *body_transforms(spec, q))
+        report = dataclasses.replace(self.report, foot_clearance=corners[..., 1].min(axis=(-2, -1)))
+        return dataclasses.replace(self, joint_q=q, joint_qd=_cycle_velocities(spec, q, self.stride_length,
+                                                                                 self.cycle_duration_ref),
+                                   report=report, _cache={})
+
     # --- timing and speed --------------------------------------------------------------------------------
     def heel_strike_phase(self, spec: MusculoskeletonSpec, side: str, samples: int = 200) -> float:
         """Phase in [0, 1) at which the heel of one leg ("L" or "R") strikes the ground in the reference cycle,
