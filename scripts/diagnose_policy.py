@@ -16,8 +16,9 @@ log. As a yardstick for the muscles it also tracks the policy's reference cycle 
 implicit PD actuators at the skeleton file's kp, no muscles, no policy) from the same kind of start. And it
 tells which way the agents fall: forward, backward or sideways, by where the head lies from the midpoint of
 the ankles (heading frame) at each agent's last control step upright. ``--balance-feedback`` runs the policy
-and the zero residuals with that multiple of the tuned balance feedback instead of the policy's own. Prints
-one JSON object.
+and the zero residuals with that multiple of the tuned balance feedback instead of the policy's own, and
+``--reference-sagittal`` with that reference cycle (``normative``: :func:`gaitwarp.gait.angles.normative_reference`),
+the ideal PD tracking too. Prints one JSON object.
 """
 
 from __future__ import annotations
@@ -36,8 +37,8 @@ sys.path.insert(0, REPO)
 from gaitwarp.learn.checkpoint import load_checkpoint  # noqa: E402
 from gaitwarp.learn.samplers import ConditionSampler  # noqa: E402
 from gaitwarp.sim.conditions import ConditionLayout, Conditions  # noqa: E402
-from gaitwarp.sim.gait_env import (FOOT_BODIES, HEAD_BODY, ideal_pd_steps_to_first_fall, policy_environment,  # noqa: E402
-                                   steps_to_first_fall, trained_conditions)
+from gaitwarp.sim.gait_env import (FOOT_BODIES, HEAD_BODY, REFERENCE_SAGITTAL, ideal_pd_steps_to_first_fall,  # noqa: E402
+                                   policy_environment, steps_to_first_fall, trained_conditions)
 from gaitwarp.sim.reference_motion import ReferenceMotion  # noqa: E402
 from gaitwarp.sim.rotations import torch_heading, torch_to_heading_frame  # noqa: E402
 from gaitwarp.sim.usd_asset import load_usd_asset  # noqa: E402
@@ -108,6 +109,9 @@ def main(argv=None):
     parser.add_argument("--seconds", type=float, default=2.0)
     parser.add_argument("--balance-feedback", type=float, default=None,
                         help="multiple of the tuned balance feedback to run with (default: the policy's own)")
+    parser.add_argument("--reference-sagittal", choices=REFERENCE_SAGITTAL, default=None,
+                        help="the reference cycle's sagittal angles to run with (default: the policy's own; the "
+                             "replay of the training's episodes keeps its own)")
     args = parser.parse_args(argv)
     if not os.path.isfile(args.policy):
         parser.error(f"--policy {args.policy!r}: file not found")
@@ -115,7 +119,8 @@ def main(argv=None):
     reference = ReferenceMotion.from_bvh(spec)
     layout = ConditionLayout.from_spec(spec)
     torch_device = wp.device_to_torch(wp.get_device(args.device))
-    options = None if args.balance_feedback is None else {"balance_feedback": args.balance_feedback}
+    options = {key: value for key, value in (("balance_feedback", args.balance_feedback),
+                                              ("reference_sagittal", args.reference_sagittal)) if value is not None}
     report = {"policy": os.path.relpath(os.path.abspath(args.policy), REPO), "agents": args.agents}
     sampler = ConditionSampler(layout, device=torch_device)
     healthy = Conditions.healthy(layout, args.agents, torch_device)
@@ -139,6 +144,7 @@ def main(argv=None):
             report["max_mean_abs_action"] = float(magnitude[:-1].max())
             report["mean_abs_residual_rad"] = float(magnitude[:-1].mean()) * env.config.residual_scale
     report["balance_feedback"] = env.config.balance_feedback
+    report["reference_sagittal"] = env.config.reference_sagittal
     phase = torch.rand(args.agents, generator=torch.Generator(device=torch_device).manual_seed(0), device=torch_device)
     report["ideal_pd_mean_upright_s"] = float(ideal_pd_steps_to_first_fall(
         spec, env.reference, phase, steps, device=args.device).float().mean()) * env.control_dt

@@ -184,21 +184,24 @@ def test_train_then_evaluate_from_the_command_line(tmp_path, capsys):
 
 def test_diagnose_policy_compares_the_shipped_policy_with_zero_residuals(capsys):
     """scripts/diagnose_policy.py on the shipped policy: times upright within the run, actions measured."""
+    from gaitwarp.learn.checkpoint import load_checkpoint
+
     module = load_script("diagnose_policy")
     module.main(["--policy", str(cli.SHIPPED_POLICY), "--device", "cpu", "--agents", "2", "--seconds", "0.2",
-                 "--balance-feedback", "1"])
+                 "--balance-feedback", "1", "--reference-sagittal", "bvh"])
     out = capsys.readouterr().out
     report = json.loads(out[out.index("{"):out.rindex("}") + 1])
     for key in ("policy_mean_upright_s", "zero_residuals_mean_upright_s", "trained_anatomies_mean_upright_s",
                 "ideal_pd_mean_upright_s"):
         assert 0.0 <= report[key] <= 0.2 + 1e-6
     assert report["balance_feedback"] == 1.0
+    # The shipped policy tracks the normative cycle; the option runs it on the walk's.
+    assert load_checkpoint(str(cli.SHIPPED_POLICY))["env_config"]["reference_sagittal"] == "normative"
+    assert report["reference_sagittal"] == "bvh"
     for key in ("policy_falls", "zero_residuals_falls", "trained_anatomies_falls"):  # every agent counted once
         assert set(report[key]) == {"forward", "backward", "sideways", "upright"} and sum(report[key].values()) == 2
     assert report["mean_abs_action"] > 0.0
     assert 0.0 <= report["training_episodes_falls_per_agent_s"] <= 30.0  # at most every agent every step
-    from gaitwarp.learn.checkpoint import load_checkpoint
-
     residual_scale = load_checkpoint(str(cli.SHIPPED_POLICY))["env_config"]["residual_scale"]
     assert report["mean_abs_residual_rad"] == pytest.approx(residual_scale * report["mean_abs_action"])
 
@@ -231,6 +234,7 @@ def test_env_options_parse_booleans_and_policies_from_before_the_per_agent_curri
     module = load_script("train_policy")
     assert module.env_config_from(["curriculum_per_agent=0"]).curriculum_per_agent is False
     assert module.env_config_from(["curriculum_per_agent=true"]).curriculum_per_agent is True
+    assert module.env_config_from(["reference_sagittal=normative"]).reference_sagittal == "normative"
     with pytest.raises(SystemExit, match="curriculum_per_agent takes 0, 1, false or true"):
         module.env_config_from(["curriculum_per_agent=yes"])
     # A run recorded without the option drew every agent at one level: resumed, it still does (and asking
