@@ -137,9 +137,9 @@ def normative_reference(spec: MusculoskeletonSpec, reference: ReferenceMotion, s
     Each leg's normative cycle starts at that leg's heel strike in ``reference`` (Zeni's rule,
     :meth:`ReferenceMotion.heel_strike_phase`); the right leg's is half a cycle from the left's, so a
     symmetric cycle stays symmetric. The changed legs would float or sink, so the root height is moved, phase
-    by phase, to put the lowest foot-box corner on the ground. The walk's own angles lie in the band for only
-    27 / 20 / 22 % (hip / knee / ankle) of the cycle, short of the 80 % a policy imitating it is asked for
-    (reports/policy_training.md, Session 8).
+    by phase, to put the lowest foot-box corner on the ground. The walk's own knee and ankle lie in the band
+    for only 20 and 22 % of the cycle (its hip 86 %), short of the 80 % a policy imitating it is asked for
+    (``gaitwarp demo``'s ``normative_band_fraction.reference``; reports/policy_training.md, Sessions 8 and 25).
     """
     q = reference.joint_q.copy()
     phase = np.arange(reference.phase_count) / reference.phase_count
