@@ -43,10 +43,14 @@ from gaitwarp.sim.usd_asset import load_usd_asset  # noqa: E402
 def upright_muscles(policy_path, spec, reference, layout, gains: torch.Tensor, phase: torch.Tensor,
                     seconds: float) -> torch.Tensor:
     """Time upright [s] of healthy agents in the walking environment (muscle network of ``policy_path``,
-    zero residuals, balance feedback with ``gains`` [A, 10]), [A]."""
+    zero residuals, balance feedback with ``gains`` [A, 10]) tracking the walk's own cycle, [A]."""
     agents = gains.shape[0]
+    # The walk's cycle whatever the policy tracks: the gains were searched on it (reports/balance_feedback.json).
+    # On the normative cycle they keep tests/test_balance.py's 4 start phases up 0.86 s of 1.5 s (0.63 s
+    # without feedback); on the walk's, all 1.5 s (0.67 s): reports/policy_training.md, Session 25.
     env, _ = policy_environment(policy_path, spec, reference, Conditions.healthy(layout, agents),
-                                ConditionSampler(layout), device="cpu", env_options={"balance_feedback": 1.0})
+                                ConditionSampler(layout), device="cpu",
+                                env_options={"balance_feedback": 1.0, "reference_sagittal": "bvh"})
     env.balance_gains = gains.clone()
     env.reset()
     env.phase = phase.clone()
