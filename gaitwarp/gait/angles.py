@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..sim.reference_motion import ReferenceMotion, body_transforms, foot_corners
+from ..sim.reference_motion import ReferenceMotion, lowest_foot_height
 from ..sim.spec import MusculoskeletonSpec
 
 NORMATIVE_PATH = Path(__file__).resolve().parents[2] / "assets" / "data" / "normative_schwartz2008.json"
@@ -152,8 +152,7 @@ def normative_reference(spec: MusculoskeletonSpec, reference: ReferenceMotion, s
             clinical = np.interp(cycle, pct / 100.0, (lo + hi) / 2.0, period=1.0)
             # Inverse of sagittal_angles: the sign is +-1, and the hip's clinical angle includes the pelvis tilt.
             q[:, c] = np.radians(SAGITTAL[joint][1] * (clinical - (tilt if joint == "hip" else 0.0)))
-    lowest = foot_corners(spec, *body_transforms(spec, q))[..., 1].min(axis=(-2, -1))
-    q[:, 1] -= lowest
+    q[:, 1] -= lowest_foot_height(spec, q)
     return reference.with_coordinates(spec, q)
 
 

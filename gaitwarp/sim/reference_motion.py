@@ -208,14 +208,18 @@ def foot_corners(spec: MusculoskeletonSpec, body_rot: np.ndarray, body_pos: np.n
     return body_pos[..., feet, None, :] + np.einsum("...fij,fkj->...fki", body_rot[..., feet, :, :], local)
 
 
+def lowest_foot_height(spec: MusculoskeletonSpec, joint_q: np.ndarray) -> np.ndarray:
+    """Height [m] of the lowest foot-box corner for joint coordinates [..., C], [...]."""
+    return foot_corners(spec, *body_transforms(spec, joint_q))[..., 1].min(axis=(-2, -1))
+
+
 def standing_root_height(spec: MusculoskeletonSpec) -> float:
     """Root (pelvis) height [m] of the zero pose lowered so its lowest foot-box corner is at y = 0
     (as :func:`gaitwarp.sim.builder.build_model` stands every agent)."""
     q = np.zeros(_coord_count(spec))
     q[0:3] = spec.body_xform[0, :3]
     q[6] = 1.0
-    corners = foot_corners(spec, *body_transforms(spec, q))
-    return float(spec.body_xform[0, 1] - corners[..., 1].min())
+    return float(spec.body_xform[0, 1] - lowest_foot_height(spec, q))
 
 
 def _coord_count(spec: MusculoskeletonSpec) -> int:
@@ -698,12 +702,11 @@ class ReferenceMotion:
         T = N * bvh.frame_time
         qd = _cycle_velocities(spec, samples, stride, T)
         bones = bone_direction_check(spec, bvh, body_bvh)
-        corners = foot_corners(spec, *body_transforms(spec, samples))
         report = RetargetReport(
             bones=bones, revolute_residual_deg=info["residual"], clamp_count=clamp_count, frame_count=N,
             heading_offset_deg=float(np.degrees(info["heading"])), rest_forward_angle_deg=info["rest_angle"],
             cyclic_gap=cyclic_gap, height_scale=info["height_scale"], symmetry_gap_deg=sym_gap,
-            foot_clearance=corners[..., 1].min(axis=(-2, -1)), body_bvh=body_bvh)
+            foot_clearance=lowest_foot_height(spec, samples), body_bvh=body_bvh)
         return cls(spec=spec, joint_q=samples, joint_qd=qd, stride_length=stride, cycle_duration_ref=T, report=report)
 
     def with_coordinates(self, spec: MusculoskeletonSpec, joint_q: np.ndarray) -> ReferenceMotion:
@@ -713,8 +716,7 @@ class ReferenceMotion:
             raise ValueError(f"joint_q must have the cycle's shape {self.joint_q.shape}, got {joint_q.shape}")
         lo, hi = _limits(spec)
         q = np.clip(joint_q, lo, hi)
-        corners = foot_corners(spec, *body_transforms(spec, q))
-        report = dataclasses.replace(self.report, foot_clearance=corners[..., 1].min(axis=(-2, -1)))
+        report = dataclasses.replace(self.report, foot_clearance=lowest_foot_height(spec, q))
         return dataclasses.replace(self, joint_q=q, joint_qd=_cycle_velocities(spec, q, self.stride_length,
                                                                                  self.cycle_duration_ref),
                                    report=report, _cache={})
