@@ -13,6 +13,7 @@ from gaitwarp.learn.muscle_net import MuscleCoordinationNetwork
 from gaitwarp.learn.ppo import Trainer, TrainerConfig
 from gaitwarp.learn.samplers import ConditionSampler
 from gaitwarp.sim.conditions import FIELDS, ConditionLayout
+from gaitwarp.sim.balance import GAIN_NAMES, TUNED_GAINS
 from gaitwarp.sim.gait_env import GaitEnv, GaitEnvConfig
 from gaitwarp.sim.muscle_control import network_input_size
 from gaitwarp.sim.reference_motion import ReferenceMotion, mirror_joint_q
@@ -53,7 +54,7 @@ def test_shapes_and_finiteness(spec, reference):
 
 
 def test_reward_is_maximal_on_the_reference_motion(spec, reference):
-    env = _env(spec, reference)
+    env = _env(spec, reference, pose_weight=2.0)
     env.reset()
     q, qd = env._reference_pose()
     env.sim.reset(None, joint_q=q, joint_qd=qd)
@@ -61,13 +62,26 @@ def test_reward_is_maximal_on_the_reference_motion(spec, reference):
     terms = env.reward_terms()
     torch.testing.assert_close(terms["step"], torch.ones(3), atol=1e-5, rtol=0)
     torch.testing.assert_close(terms["velocity"], torch.ones(3), atol=1e-6, rtol=0)
+    torch.testing.assert_close(terms["pose"], torch.ones(3), atol=1e-6, rtol=0)
     # Moving the feet away from the reference lowers the step term; a wrong speed lowers the velocity term.
     q2 = q.clone()
-    q2[:, 7] += 0.3  # FemurR's first angle is the first rotational coordinate
+    q2[:, 7] += 0.3  # FemurR's first angle is the first rotational coordinate: the right hip's flexion
+    q2[:, 10] -= 0.2  # TibiaR's, the right knee's (FemurR's joint has 3 coordinates)
+    q2[:, 8] += 0.5  # the hip's second angle (rotation), not a sagittal one: the pose term does not read it
     env.sim.reset(None, joint_q=q2, joint_qd=qd)
     env.average_velocity = env.target_speed() + 0.5
     lower = env.reward_terms()
     assert torch.all(lower["step"] < 0.99) and torch.all(lower["velocity"] < 0.2)
+    # exp(-w (0.3^2 + 0.2^2)) with w = 2
+    torch.testing.assert_close(lower["pose"], torch.full((3,), math.exp(-2.0 * 0.13)), atol=1e-5, rtol=0)
+
+
+def test_stance_ankle_feedback_scales_the_ankle_gains_only(spec, reference):
+    env = _env(spec, reference, balance_feedback=0.5, stance_ankle_feedback=0.0)
+    tuned = 0.5 * torch.tensor(TUNED_GAINS)
+    expected = torch.where(torch.tensor([n.startswith("stance_ankle") for n in GAIN_NAMES]), 0.0, tuned)
+    assert int((expected == 0).sum()) == 2
+    torch.testing.assert_close(env.balance_gains, expected.repeat(3, 1))
 
 
 def test_normative_reference_option_tracks_the_normative_cycle(spec, reference):

@@ -21,7 +21,7 @@ import numpy as np
 import torch
 import warp as wp
 
-from ..gait.angles import normative_reference
+from ..gait.angles import normative_reference, sagittal_coordinates
 from ..kernels import assistance
 from ..learn.checkpoint import load_checkpoint
 from ..learn.muscle_net import NETWORK_INPUT_SCALE, MuscleCoordinationNetwork
@@ -30,7 +30,7 @@ from ..learn.ppo import ActorCritic, SignedPermutation, VecEnv
 from ..learn.samplers import ConditionSampler
 from .builder import build_model
 from .conditions import FIELDS, Conditions
-from .balance import TUNED_GAINS, BalanceFeedback
+from .balance import GAIN_NAMES, TUNED_GAINS, BalanceFeedback
 from .muscle_control import MuscleNetworkController
 from .reference_motion import ReferenceMotion, leg_scale, mirror_body_map, mirror_joint_q, mirror_name
 from .rotations import torch_heading, torch_quat_rotate, torch_quat_to_matrix, torch_to_heading_frame
@@ -41,6 +41,8 @@ FOOT_BODIES = ("TalusR", "TalusL")
 HEAD_BODY = "Head"
 REFERENCE_SAGITTAL = ("bvh", "normative")
 """Values of :attr:`GaitEnvConfig.reference_sagittal`."""
+STANCE_ANKLE_GAINS = [i for i, name in enumerate(GAIN_NAMES) if name.startswith("stance_ankle")]
+"""Columns of the balance gains that :attr:`GaitEnvConfig.stance_ankle_feedback` scales."""
 
 
 @dataclasses.dataclass
@@ -60,6 +62,12 @@ class GaitEnvConfig:
     balance_feedback: float = 0.0
     """Multiplier of :data:`gaitwarp.sim.balance.TUNED_GAINS` in the balance feedback added to the PD targets
     (0: none, as Generative GaitNet; 1: the tuned feedback, :mod:`gaitwarp.sim.balance`)."""
+    stance_ankle_feedback: float = 1.0
+    """Multiplier of the feedback's two stance-ankle gains (the ankle strategy), on top of ``balance_feedback``
+    (0: the hips' feedback only). The term reads the centre of mass's raw forward offset from the stance
+    ankle, which the reference gait itself has (behind it after heel strike, ahead of it in late stance), so
+    on a healthy walk it moves the ankle target up to 34 deg from the cycle: +33 deg at heel strike, -33 deg
+    at 42 % of the cycle (reports/policy_training.md, Session 26)."""
     phase_speed_scale: float = 0.001
     """Policy action -> extra phase per control step [cycles]."""
     pelvis_fall_ratio: float = 0.6
@@ -88,6 +96,10 @@ class GaitEnvConfig:
     """r_step = exp(-w |foot position - reference foot position|^2 [m^2]), pelvis-relative, both feet."""
     metabolic_weight: float = 8.0
     """r_metabolic = exp(-w mean(|activation|)^2) (Generative GaitNet)."""
+    pose_weight: float = 0.0
+    """r_pose = exp(-w sum((sagittal hip, knee and ankle coordinate - reference [rad])^2)), both legs (0: the
+    term is 1, Generative GaitNet has none). What asks the policy for the reference's joint angles: the other
+    terms read the feet, the head, the speed and the muscles only."""
     alive_reward: float = 0.0
     """Reward per control step that ends upright, added to the product of the terms (0: Generative GaitNet's
     product alone). The product is near 0 once the feet leave the reference's places, and so is then the
@@ -162,6 +174,8 @@ class GaitEnv(VecEnv):
         self.control_dt = self.config.substeps * self.sim.config.dt
         self._head = spec.body_index(HEAD_BODY)
         self._feet = torch.tensor([spec.body_index(n) for n in FOOT_BODIES], device=self.device)
+        self._sagittal = torch.tensor([c for side in ("R", "L") for c in sagittal_coordinates(spec, side).values()],
+                                      device=self.device)
         # Constant vectors made once: a torch.tensor(list) per step would be a host-to-device copy per step.
         self._up = torch.tensor([0.0, 1.0, 0.0], device=self.device).expand(num_envs, 3)
         self._horizontal = torch.tensor([1.0, 0.0, 1.0], device=self.device)
@@ -186,7 +200,9 @@ class GaitEnv(VecEnv):
         self._control_steps = 0
         self._reference_state = self.msm.model.state()
         self.balance = BalanceFeedback(spec, reference, self.device)
-        self.balance_gains = self.config.balance_feedback * torch.tensor(TUNED_GAINS, device=self.device).repeat(num_envs, 1)
+        gains = torch.tensor(TUNED_GAINS, device=self.device)
+        gains[STANCE_ANKLE_GAINS] *= self.config.stance_ankle_feedback
+        self.balance_gains = self.config.balance_feedback * gains.repeat(num_envs, 1)
         """Balance-feedback gains of each agent, [A, 10] (:data:`gaitwarp.sim.balance.GAIN_NAMES`)."""
         self._body_mass = wp.to_torch(self.msm.model.body_mass).view(num_envs, self.msm.body_count)
         if self.config.unassisted_every < 1:
@@ -323,7 +339,8 @@ class GaitEnv(VecEnv):
         return self.reference.pose(self.phase, stride, cadence, global_scale, leg_scale)
 
     def reward_terms(self) -> dict[str, torch.Tensor]:
-        """Each reward term in (0, 1], [A]: head stability, average velocity, step placement, metabolic cost."""
+        """Each reward term in (0, 1], [A]: head stability, average velocity, step placement, metabolic cost,
+        sagittal pose."""
         cfg = self.config
         body_q, body_qd = self.sim.torch("body_q"), self.sim.torch("body_qd")
         head_velocity = body_qd[:, self._head, :3]
@@ -342,7 +359,9 @@ class GaitEnv(VecEnv):
                            .pow(2).sum((1, 2)))
         activation = self.sim.torch("activation")
         r_metabolic = torch.exp(-cfg.metabolic_weight * activation.abs().mean(1).pow(2))
-        return {"head": r_head, "velocity": r_velocity, "step": r_step, "metabolic": r_metabolic}
+        pose_error = self.sim.torch("joint_q")[:, self._sagittal] - reference_q[:, self._sagittal]
+        r_pose = torch.exp(-cfg.pose_weight * pose_error.pow(2).sum(1))
+        return {"head": r_head, "velocity": r_velocity, "step": r_step, "metabolic": r_metabolic, "pose": r_pose}
 
     def _feet_relative(self, body_q):
         cos, sin = torch_heading(body_q[:, 0, 3:7])
