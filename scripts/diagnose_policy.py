@@ -16,7 +16,8 @@ log. As a yardstick for the muscles it also tracks the policy's reference cycle 
 implicit PD actuators at the skeleton file's kp, no muscles, no policy) from the same kind of start. And it
 tells which way the agents fall: forward, backward or sideways, by where the head lies from the midpoint of
 the ankles (heading frame) at each agent's last control step upright. ``--balance-feedback`` runs the policy
-and the zero residuals with that multiple of the tuned balance feedback instead of the policy's own, and
+and the zero residuals with that multiple of the tuned balance feedback instead of the policy's own,
+``--stance-ankle-feedback`` with that multiple of its stance-ankle gains, and
 ``--reference-sagittal`` with that reference cycle (``normative``: :func:`gaitwarp.gait.angles.normative_reference`),
 the ideal PD tracking too. Prints one JSON object.
 """
@@ -109,6 +110,9 @@ def main(argv=None):
     parser.add_argument("--seconds", type=float, default=2.0)
     parser.add_argument("--balance-feedback", type=float, default=None,
                         help="multiple of the tuned balance feedback to run with (default: the policy's own)")
+    parser.add_argument("--stance-ankle-feedback", type=float, default=None,
+                        help="multiple of the balance feedback's stance-ankle gains to run with (default: the "
+                             "policy's own)")
     parser.add_argument("--reference-sagittal", choices=REFERENCE_SAGITTAL, default=None,
                         help="the reference cycle's sagittal angles to run with (default: the policy's own; the "
                              "replay of the training's episodes keeps its own)")
@@ -120,6 +124,7 @@ def main(argv=None):
     layout = ConditionLayout.from_spec(spec)
     torch_device = wp.device_to_torch(wp.get_device(args.device))
     options = {key: value for key, value in (("balance_feedback", args.balance_feedback),
+                                              ("stance_ankle_feedback", args.stance_ankle_feedback),
                                               ("reference_sagittal", args.reference_sagittal)) if value is not None}
     report = {"policy": os.path.relpath(os.path.abspath(args.policy), REPO), "agents": args.agents}
     sampler = ConditionSampler(layout, device=torch_device)
@@ -144,6 +149,7 @@ def main(argv=None):
             report["max_mean_abs_action"] = float(magnitude[:-1].max())
             report["mean_abs_residual_rad"] = float(magnitude[:-1].mean()) * env.config.residual_scale
     report["balance_feedback"] = env.config.balance_feedback
+    report["stance_ankle_feedback"] = env.config.stance_ankle_feedback
     report["reference_sagittal"] = env.config.reference_sagittal
     phase = torch.rand(args.agents, generator=torch.Generator(device=torch_device).manual_seed(0), device=torch_device)
     report["ideal_pd_mean_upright_s"] = float(ideal_pd_steps_to_first_fall(

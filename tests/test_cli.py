@@ -188,13 +188,13 @@ def test_diagnose_policy_compares_the_shipped_policy_with_zero_residuals(capsys)
 
     module = load_script("diagnose_policy")
     module.main(["--policy", str(cli.SHIPPED_POLICY), "--device", "cpu", "--agents", "2", "--seconds", "0.2",
-                 "--balance-feedback", "1", "--reference-sagittal", "bvh"])
+                 "--balance-feedback", "1", "--reference-sagittal", "bvh", "--stance-ankle-feedback", "0.5"])
     out = capsys.readouterr().out
     report = json.loads(out[out.index("{"):out.rindex("}") + 1])
     for key in ("policy_mean_upright_s", "zero_residuals_mean_upright_s", "trained_anatomies_mean_upright_s",
                 "ideal_pd_mean_upright_s"):
         assert 0.0 <= report[key] <= 0.2 + 1e-6
-    assert report["balance_feedback"] == 1.0
+    assert report["balance_feedback"] == 1.0 and report["stance_ankle_feedback"] == 0.5
     # The shipped policy tracks the normative cycle; the option runs it on the walk's.
     assert load_checkpoint(str(cli.SHIPPED_POLICY))["env_config"]["reference_sagittal"] == "normative"
     assert report["reference_sagittal"] == "bvh"
@@ -235,6 +235,8 @@ def test_env_options_parse_booleans_and_policies_from_before_the_per_agent_curri
     assert module.env_config_from(["curriculum_per_agent=0"]).curriculum_per_agent is False
     assert module.env_config_from(["curriculum_per_agent=true"]).curriculum_per_agent is True
     assert module.env_config_from(["reference_sagittal=normative"]).reference_sagittal == "normative"
+    config = module.env_config_from(["stance_ankle_feedback=0", "pose_weight=2"])
+    assert (config.stance_ankle_feedback, config.pose_weight) == (0.0, 2.0)
     with pytest.raises(SystemExit, match="curriculum_per_agent takes 0, 1, false or true"):
         module.env_config_from(["curriculum_per_agent=yes"])
     # A run recorded without the option drew every agent at one level: resumed, it still does (and asking
