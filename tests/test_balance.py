@@ -76,6 +76,17 @@ def test_each_gain_acts_on_its_quantity_in_its_column(spec, reference, feedback)
     forward_offset = float((q[0, :, 2] * weight[0]).sum() - q[0, spec.body_index("TalusR"), 2])
     out = feedback.offsets(q, qd, mass, stance_phase, torch.tensor([0.0]), _only("stance_ankle_flexion_per_offset", 1.0))
     assert out[0, cols["TalusR"]] == pytest.approx(forward_offset, abs=1e-5) and torch.count_nonzero(out) <= 1
+    # Given the reference pose, the stance ankle reads the offset's deviation from the reference's: none on the
+    # reference itself, the COM's forward shift when the body but the stance talus moved 0.05 m.
+    out = feedback.offsets(q, qd, mass, stance_phase, torch.tensor([0.0]), _only("stance_ankle_flexion_per_offset", 1.0),
+                           reference_body_q=q)
+    assert torch.count_nonzero(out) == 0 and abs(forward_offset) > 0.005
+    shifted, _, _ = _state(spec, com_shift=(0.0, 0.0, 0.05))
+    shifted[0, spec.body_index("TalusR"), 2] -= 0.05  # the stance ankle stays: only the rest of the body moved
+    out = feedback.offsets(shifted, qd, mass, stance_phase, torch.tensor([0.0]),
+                           _only("stance_ankle_flexion_per_offset", 1.0), reference_body_q=q)
+    com_shift = 0.05 * (1.0 - float(weight[0, spec.body_index("TalusR")]))  # the talus's own mass stayed
+    assert out[0, cols["TalusR"]] == pytest.approx(com_shift, abs=1e-6) and torch.count_nonzero(out) == 1
     # Offsets are clamped.
     out = feedback.offsets(q, qd, mass, stance_phase, speed, _only("swing_hip_flexion_per_velocity", 100.0))
     assert out[0, cols["FemurL"]] == pytest.approx(-MAX_OFFSET)

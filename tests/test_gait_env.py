@@ -8,7 +8,7 @@ import pytest
 import torch
 import warp as wp
 
-from gaitwarp.gait.angles import normative_reference
+from gaitwarp.gait.angles import normative_reference, sagittal_coordinates
 from gaitwarp.learn.muscle_net import MuscleCoordinationNetwork
 from gaitwarp.learn.ppo import Trainer, TrainerConfig
 from gaitwarp.learn.samplers import ConditionSampler
@@ -237,6 +237,32 @@ def test_balance_feedback_adds_its_offsets_to_the_pd_targets(spec, reference):
         env.step(actions)
     torch.testing.assert_close(wp.to_torch(balanced.controller.target_q) - wp.to_torch(plain.controller.target_q),
                                expected, atol=1e-6, rtol=0)
+
+
+def test_stance_ankle_offset_from_the_reference_pose(spec, reference):
+    """``stance_ankle_offset="reference"``: an agent on its reference pose gets only the speed-error part of the
+    stance-ankle feedback (the offset's deviation is 0), the hips' feedback unchanged; a bad value is named."""
+    raw = _env(spec, reference, balance_feedback=1.0)
+    relative = _env(spec, reference, balance_feedback=1.0, stance_ankle_offset="reference")
+    targets = {}
+    for name, env in (("raw", raw), ("relative", relative)):
+        env.reset()
+        reference_q, reference_qd = env._reference_pose()
+        env.sim.reset(None, joint_q=reference_q, joint_qd=reference_qd)
+        state = env.sim.torch("body_q").clone(), env.sim.torch("body_qd").clone()
+        env.step(torch.zeros((3, env.num_actions)))
+        targets[name] = wp.to_torch(env.controller.target_q) - reference_q[:, 7:]
+    speed_only = torch.where(torch.tensor([n == "stance_ankle_flexion_per_velocity" for n in GAIN_NAMES]),
+                             relative.balance_gains, 0.0)
+    speed_term = relative.balance.offsets(*state, relative._body_mass, relative.phase, relative.target_speed(),
+                                          speed_only)
+    ankles = [sagittal_coordinates(spec, side)["ankle"] - 7 for side in ("R", "L")]
+    others = [c for c in range(targets["raw"].shape[1]) if c not in ankles]
+    torch.testing.assert_close(targets["relative"][:, ankles], speed_term[:, ankles], atol=1e-5, rtol=0)
+    torch.testing.assert_close(targets["relative"][:, others], targets["raw"][:, others], atol=1e-6, rtol=0)
+    assert float((targets["raw"][:, ankles] - targets["relative"][:, ankles]).abs().max()) > 0.01  # [rad]
+    with pytest.raises(ValueError, match=r"stance_ankle_offset: 'com' is not one of \('raw', 'reference'\)"):
+        _env(spec, reference, stance_ankle_offset="com")
 
 
 def _sided(name):

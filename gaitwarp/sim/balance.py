@@ -10,7 +10,8 @@ the hips and the stance ankle, from the agent's state in its heading frame (x la
 - swing hip abduction: COM lateral velocity and lateral offset from the stance ankle;
 - stance hip flexion: pelvis pitch and pitch rate (the stance hip holds the pelvis upright in the world);
 - stance hip abduction: pelvis roll and roll rate;
-- stance ankle flexion: COM forward offset and velocity error (ankle strategy).
+- stance ankle flexion: COM forward offset and velocity error (ankle strategy); the offset raw, or less the
+  reference pose's at the agent's phase (``reference_body_q``: :attr:`GaitEnvConfig.stance_ankle_offset`).
 
 Joint coordinates are the hips' and ankles' first (x) and third (z) D6 axes; the same gains serve both legs
 (mirroring flips the lateral quantities and the z rotations together). The stance leg is the one whose heel
@@ -72,7 +73,8 @@ class BalanceFeedback:
         return since_right < since_left
 
     def offsets(self, body_q: torch.Tensor, body_qd: torch.Tensor, body_mass: torch.Tensor, phase: torch.Tensor,
-                target_speed: torch.Tensor, gains: torch.Tensor) -> torch.Tensor:
+                target_speed: torch.Tensor, gains: torch.Tensor, reference_body_q: torch.Tensor | None = None
+                ) -> torch.Tensor:
         """Offsets of the PD targets [rad], [A, coords - 7].
 
         Args:
@@ -82,6 +84,10 @@ class BalanceFeedback:
             phase: Gait phase [cycles], [A].
             target_speed: Requested forward speed [m/s], [A].
             gains: Feedback gains in :data:`GAIN_NAMES` order, [A, 10] (or [10]).
+            reference_body_q: Body poses of the reference pose at each agent's phase, [A, B, 7]; given, the stance
+                ankle reads the COM's forward offset from it minus the reference's, the deviation from the cycle
+                (the cycle's own offset, behind the ankle after heel strike and ahead of it in late stance,
+                otherwise moves the ankle target by up to ``MAX_OFFSET`` on a gait that follows the cycle).
         """
         pelvis = body_q[:, 0, 3:7]
         cos, sin = torch_heading(pelvis)
@@ -96,6 +102,9 @@ class BalanceFeedback:
         pitch_rate, roll_rate = spin[:, 0], -spin[:, 2]
         weight = body_mass / body_mass.sum(1, keepdim=True)
         com = (body_q[:, :, :3] * weight[..., None]).sum(1)
+        if reference_body_q is not None:
+            reference_cos, reference_sin = torch_heading(reference_body_q[:, 0, 3:7])
+            reference_com = (reference_body_q[:, :, :3] * weight[..., None]).sum(1)
         com_velocity = heading((body_qd[:, :, :3] * weight[..., None]).sum(1))
         speed_error = com_velocity[:, 2] - target_speed
         g = gains.expand(body_q.shape[0], len(GAIN_NAMES)).unbind(1)
@@ -103,12 +112,16 @@ class BalanceFeedback:
         out = torch.zeros((body_q.shape[0], self._target_count), device=body_q.device)
         for stance, swing, on in (("R", "L", right), ("L", "R", ~right)):
             offset = heading(com - body_q[:, self._ankle_body[stance], :3])
+            ankle_offset = offset[:, 2]
+            if reference_body_q is not None:
+                ankle_offset = ankle_offset - torch_to_heading_frame(
+                    reference_com - reference_body_q[:, self._ankle_body[stance], :3], reference_cos, reference_sin)[:, 2]
             terms = (
                 (self._hip[swing], g[0] * speed_error + g[1] * offset[:, 2]),
                 (self._hip[swing] + 2, g[2] * com_velocity[:, 0] + g[3] * offset[:, 0]),
                 (self._hip[stance], g[4] * pitch + g[5] * pitch_rate),
                 (self._hip[stance] + 2, g[6] * roll + g[7] * roll_rate),
-                (self._ankle[stance], g[8] * offset[:, 2] + g[9] * speed_error),
+                (self._ankle[stance], g[8] * ankle_offset + g[9] * speed_error),
             )
             for column, value in terms:
                 out[:, column] += value * on

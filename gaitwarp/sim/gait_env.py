@@ -41,6 +41,8 @@ FOOT_BODIES = ("TalusR", "TalusL")
 HEAD_BODY = "Head"
 REFERENCE_SAGITTAL = ("bvh", "normative")
 """Values of :attr:`GaitEnvConfig.reference_sagittal`."""
+STANCE_ANKLE_OFFSETS = ("raw", "reference")
+"""Values of :attr:`GaitEnvConfig.stance_ankle_offset`."""
 STANCE_ANKLE_GAINS = [i for i, name in enumerate(GAIN_NAMES) if name.startswith("stance_ankle")]
 """Columns of the balance gains that :attr:`GaitEnvConfig.stance_ankle_feedback` scales."""
 
@@ -68,6 +70,10 @@ class GaitEnvConfig:
     ankle, which the reference gait itself has (behind it after heel strike, ahead of it in late stance), so
     on a healthy walk it moves the ankle target up to 34 deg from the cycle: +33 deg at heel strike, -33 deg
     at 42 % of the cycle (reports/policy_training.md, Session 26)."""
+    stance_ankle_offset: str = "raw"
+    """What the stance-ankle feedback reads: ``"raw"``, the centre of mass's forward offset from the stance
+    ankle (SIMBICON's quantity), or ``"reference"``, that offset less the reference pose's at the agent's phase,
+    so the term answers deviations from the cycle and is near 0 on a gait that follows it."""
     phase_speed_scale: float = 0.001
     """Policy action -> extra phase per control step [cycles]."""
     pelvis_fall_ratio: float = 0.6
@@ -151,6 +157,9 @@ class GaitEnv(VecEnv):
         if self.config.reference_sagittal not in REFERENCE_SAGITTAL:
             raise ValueError(f"GaitEnvConfig.reference_sagittal: {self.config.reference_sagittal!r} is not one of "
                              f"{REFERENCE_SAGITTAL}")
+        if self.config.stance_ankle_offset not in STANCE_ANKLE_OFFSETS:
+            raise ValueError(f"GaitEnvConfig.stance_ankle_offset: {self.config.stance_ankle_offset!r} is not one of "
+                             f"{STANCE_ANKLE_OFFSETS}")
         if self.config.reference_sagittal == "normative":
             reference = normative_reference(spec, reference)
         self.spec, self.reference, self.sampler = spec, reference, sampler
@@ -338,6 +347,13 @@ class GaitEnv(VecEnv):
         stride, cadence, global_scale, leg_scale = self._gait_scales()
         return self.reference.pose(self.phase, stride, cadence, global_scale, leg_scale)
 
+    def _reference_body_q(self, reference_q: torch.Tensor) -> torch.Tensor:
+        """Body poses [A, B, 7] of the reference joint coordinates [A, 57] on each agent's own skeleton (a view of
+        a buffer the next call overwrites)."""
+        wp.to_torch(self._reference_state.joint_q).view(self.num_envs, -1).copy_(reference_q)
+        newton.eval_fk(self.msm.model, self._reference_state.joint_q, self.msm.model.joint_qd, self._reference_state)
+        return wp.to_torch(self._reference_state.body_q).view(self.num_envs, self.msm.body_count, 7)
+
     def reward_terms(self) -> dict[str, torch.Tensor]:
         """Each reward term in (0, 1], [A]: head stability, average velocity, step placement, metabolic cost,
         sagittal pose."""
@@ -352,9 +368,7 @@ class GaitEnv(VecEnv):
         r_velocity = torch.exp(-cfg.velocity_weight * (self.average_velocity - self.target_speed()).pow(2))
         # Feet relative to the pelvis, in the pelvis heading frame, against the reference pose at this phase.
         reference_q, _ = self._reference_pose()
-        wp.to_torch(self._reference_state.joint_q).view(self.num_envs, -1).copy_(reference_q)
-        newton.eval_fk(self.msm.model, self._reference_state.joint_q, self.msm.model.joint_qd, self._reference_state)
-        reference_body_q = wp.to_torch(self._reference_state.body_q).view(self.num_envs, self.msm.body_count, 7)
+        reference_body_q = self._reference_body_q(reference_q)
         r_step = torch.exp(-cfg.step_weight * (self._feet_relative(body_q) - self._feet_relative(reference_body_q))
                            .pow(2).sum((1, 2)))
         activation = self.sim.torch("activation")
@@ -449,8 +463,9 @@ class GaitEnv(VecEnv):
         reference_q, _ = self._reference_pose()
         target = reference_q[:, 7:] + cfg.residual_scale * actions[:, :-1]
         if cfg.balance_feedback:
+            reference_body_q = self._reference_body_q(reference_q) if cfg.stance_ankle_offset == "reference" else None
             target = target + self.balance.offsets(self.sim.torch("body_q"), self.sim.torch("body_qd"), self._body_mass,
-                                                   self.phase, self.target_speed(), self.balance_gains)
+                                                   self.phase, self.target_speed(), self.balance_gains, reference_body_q)
         wp.to_torch(self.controller.target_q).copy_(target)
         self._set_assistance(reference_q)
         self._head_velocity = self.sim.torch("body_qd")[:, self._head, :3].clone()
