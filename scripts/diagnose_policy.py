@@ -19,7 +19,10 @@ the ankles (heading frame) at each agent's last control step upright. ``--balanc
 and the zero residuals with that multiple of the tuned balance feedback instead of the policy's own,
 ``--stance-ankle-feedback`` with that multiple of its stance-ankle gains, and
 ``--reference-sagittal`` with that reference cycle (``normative``: :func:`gaitwarp.gait.angles.normative_reference`),
-the ideal PD tracking too. Prints one JSON object.
+the ideal PD tracking too. For the healthy bodies it splits the right ankle's PD target into the reference
+cycle's angle, the policy's residual and the balance feedback, with the ankle's own angle, by tenths of the
+cycle from the right heel strike (``right_ankle_deg_by_cycle_tenth``, clinical dorsiflexion). Prints one
+JSON object.
 """
 
 from __future__ import annotations
@@ -35,6 +38,7 @@ import warp as wp
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
 
+from gaitwarp.gait.angles import SAGITTAL, sagittal_coordinates  # noqa: E402
 from gaitwarp.learn.checkpoint import load_checkpoint  # noqa: E402
 from gaitwarp.learn.samplers import ConditionSampler  # noqa: E402
 from gaitwarp.sim.conditions import ConditionLayout, Conditions  # noqa: E402
@@ -61,11 +65,36 @@ def fall_directions(offset: torch.Tensor, fell: torch.Tensor) -> dict[str, int]:
             "sideways": int((fell & ~forward).sum()), "upright": int((~fell).sum())}
 
 
-def upright_steps(env, act, steps: int) -> tuple[torch.Tensor, torch.Tensor, dict[str, int]]:
+ANKLE_PARTS = ("reference", "residual", "feedback", "actual")
+"""The right ankle's PD target is reference + residual + feedback; ``actual`` is its angle (all clinical deg)."""
+
+
+def right_ankle_parts(env, actions: torch.Tensor) -> torch.Tensor:
+    """The right ankle's target parts and angle (:data:`ANKLE_PARTS`, clinical dorsiflexion [deg]) before the
+    control step that takes ``actions`` [A, actions], [A, 4], as ``GaitEnv.step`` adds them up."""
+    column = sagittal_coordinates(env.spec, "R")["ankle"]
+    reference_q, _ = env._reference_pose()
+    cfg = env.config
+    residual = cfg.residual_scale * actions.clamp(-cfg.action_clip, cfg.action_clip)[:, column - 7]
+    feedback = torch.zeros_like(residual)
+    if cfg.balance_feedback:
+        reference_body_q = env._reference_body_q(reference_q) if cfg.stance_ankle_offset == "reference" else None
+        feedback = env.balance.offsets(env.sim.torch("body_q"), env.sim.torch("body_qd"), env._body_mass, env.phase,
+                                       env.target_speed(), env.balance_gains, reference_body_q)[:, column - 7]
+    parts = torch.stack([reference_q[:, column], residual, feedback, env.sim.torch("joint_q")[:, column]], 1)
+    return SAGITTAL["ankle"][1] * torch.rad2deg(parts)
+
+
+def upright_steps(env, act, steps: int, bins: int = 10) -> tuple[torch.Tensor, torch.Tensor, dict[str, int], dict]:
     """Control steps each agent stays up before its first fall [A], the mean |action| per action dimension
-    over the agents still up after the step [actions], and :func:`fall_directions` of the first falls."""
+    over the agents still up after the step [actions], :func:`fall_directions` of the first falls, and the
+    right ankle's :func:`right_ankle_parts` averaged over those agents in ``bins`` bins of the cycle from the
+    right heel strike ({part: [bins]}, NaN where no sample fell)."""
     magnitude = torch.zeros(env.num_actions, device=env.device)
     samples = torch.zeros((), device=env.device)
+    ankle_sum = torch.zeros((bins, len(ANKLE_PARTS)), device=env.device)
+    ankle_count = torch.zeros(bins, device=env.device)
+    heel_strike = env.reference.heel_strike_phase(env.spec, "R")
     obs = env.reset()
     body_q = env.sim.torch("body_q")  # a view: it follows the simulation
     head, ankles = env.spec.body_index(HEAD_BODY), [env.spec.body_index(b) for b in FOOT_BODIES]
@@ -73,16 +102,22 @@ def upright_steps(env, act, steps: int) -> tuple[torch.Tensor, torch.Tensor, dic
 
     def act_and_keep(obs):
         last["actions"] = act(obs)
+        last["ankle"] = right_ankle_parts(env, last["actions"])
+        last["bin"] = (((env.phase - heel_strike) % 1.0) * bins).long().clamp(max=bins - 1)
         return last["actions"]
 
     def accumulate(up: torch.Tensor) -> None:
         magnitude.add_((last["actions"].abs() * up[:, None]).sum(0))
         samples.add_(up.sum())
+        ankle_sum.index_add_(0, last["bin"], last["ankle"] * up[:, None])
+        ankle_count.index_add_(0, last["bin"], up.float())
         # A fallen agent has restarted by now: keep the offset of its last step upright.
         last["offset"] = torch.where(up[:, None], head_offset_from_ankles(body_q, head, ankles), last["offset"])
 
     count = steps_to_first_fall(env, obs, act_and_keep, steps, accumulate)
-    return count, magnitude / samples.clamp(min=1), fall_directions(last["offset"], count < steps)
+    ankle = ankle_sum / ankle_count[:, None]  # 0 / 0: NaN, a bin no upright agent reached
+    return (count, magnitude / samples.clamp(min=1), fall_directions(last["offset"], count < steps),
+            {part: [round(float(x), 2) for x in ankle[:, k]] for k, part in enumerate(ANKLE_PARTS)})
 
 
 def training_falls_per_agent_s(policy_path: str, spec, reference, layout, agents: int, seconds: float,
@@ -141,13 +176,14 @@ def main(argv=None):
         steps = int(round(args.seconds / env.control_dt))
         act = policy.act_inference if name != "zero_residuals" else (lambda obs: torch.zeros(
             (obs.shape[0], env.num_actions), device=obs.device))
-        count, magnitude, directions = upright_steps(env, act, steps)
+        count, magnitude, directions, ankle = upright_steps(env, act, steps)
         report[f"{name}_mean_upright_s"] = float(count.float().mean()) * env.control_dt
         report[f"{name}_falls"] = directions
         if name == "policy":
             report["mean_abs_action"] = float(magnitude[:-1].mean())
             report["max_mean_abs_action"] = float(magnitude[:-1].max())
             report["mean_abs_residual_rad"] = float(magnitude[:-1].mean()) * env.config.residual_scale
+            report["right_ankle_deg_by_cycle_tenth"] = ankle
     report["balance_feedback"] = env.config.balance_feedback
     report["stance_ankle_feedback"] = env.config.stance_ankle_feedback
     report["reference_sagittal"] = env.config.reference_sagittal

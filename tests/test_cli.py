@@ -201,9 +201,40 @@ def test_diagnose_policy_compares_the_shipped_policy_with_zero_residuals(capsys)
     for key in ("policy_falls", "zero_residuals_falls", "trained_anatomies_falls"):  # every agent counted once
         assert set(report[key]) == {"forward", "backward", "sideways", "upright"} and sum(report[key].values()) == 2
     assert report["mean_abs_action"] > 0.0
+    ankle = report["right_ankle_deg_by_cycle_tenth"]
+    assert set(ankle) == {"reference", "residual", "feedback", "actual"} and all(len(v) == 10 for v in ankle.values())
     assert 0.0 <= report["training_episodes_falls_per_agent_s"] <= 30.0  # at most every agent every step
     residual_scale = load_checkpoint(str(cli.SHIPPED_POLICY))["env_config"]["residual_scale"]
     assert report["mean_abs_residual_rad"] == pytest.approx(residual_scale * report["mean_abs_action"])
+
+
+def test_right_ankle_parts_add_up_to_the_target_the_step_sets():
+    """reference + residual + feedback of diagnose_policy's ankle split is the PD target GaitEnv.step sets."""
+    import math
+
+    import warp as wp
+
+    from gaitwarp.gait.angles import SAGITTAL, sagittal_coordinates
+    from gaitwarp.learn.samplers import ConditionSampler
+    from gaitwarp.sim.conditions import ConditionLayout, Conditions
+    from gaitwarp.sim.gait_env import policy_environment
+    from gaitwarp.sim.reference_motion import ReferenceMotion
+    from gaitwarp.sim.usd_asset import load_usd_asset
+
+    module = load_script("diagnose_policy")
+    spec = load_usd_asset()
+    layout = ConditionLayout.from_spec(spec)
+    env, policy = policy_environment(str(cli.SHIPPED_POLICY), spec, ReferenceMotion.from_bvh(spec),
+                                     Conditions.healthy(layout, 2, torch.device("cpu")), ConditionSampler(layout),
+                                     device="cpu")
+    obs = env.reset()
+    actions = policy.act_inference(obs)
+    parts = module.right_ankle_parts(env, actions)
+    env.step(actions)
+    column = sagittal_coordinates(spec, "R")["ankle"] - 7
+    target = SAGITTAL["ankle"][1] * torch.rad2deg(wp.to_torch(env.controller.target_q)[:, column])
+    torch.testing.assert_close(parts[:, :3].sum(1), target, atol=1e-3, rtol=0)
+    assert float(parts[:, 2].abs().max()) > 0.1 and float(parts[:, 2].abs().max()) <= math.degrees(0.6) + 1e-3
 
 
 def test_fall_directions_reads_the_head_offset_of_fallen_agents():
