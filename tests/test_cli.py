@@ -228,7 +228,8 @@ def test_right_ankle_parts_add_up_to_the_target_the_step_sets():
                                      Conditions.healthy(layout, 2, torch.device("cpu")), ConditionSampler(layout),
                                      device="cpu")
     obs = env.reset()
-    actions = policy.act_inference(obs)
+    with torch.no_grad():
+        actions = policy.act_inference(obs)
     parts = module.right_ankle_parts(env, actions)
     env.step(actions)
     column = sagittal_coordinates(spec, "R")["ankle"] - 7
