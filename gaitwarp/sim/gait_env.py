@@ -68,8 +68,8 @@ class GaitEnvConfig:
     """Multiplier of the feedback's two stance-ankle gains (the ankle strategy), on top of ``balance_feedback``
     (0: the hips' feedback only). The term reads the centre of mass's raw forward offset from the stance
     ankle, which the reference gait itself has (behind it after heel strike, ahead of it in late stance), so
-    on a healthy walk it moves the ankle target up to 34 deg from the cycle: +33 deg at heel strike, -33 deg
-    at 42 % of the cycle (reports/policy_training.md, Session 26)."""
+    on the shipped policy's healthy walk it moves the ankle target by +33 deg just after heel strike and by -32
+    deg at 40-50 % of the cycle (``scripts/diagnose_policy.py``; reports/policy_training.md, Session 26)."""
     stance_ankle_offset: str = "raw"
     """What the stance-ankle feedback reads: ``"raw"``, the centre of mass's forward offset from the stance
     ankle (SIMBICON's quantity), or ``"reference"``, that offset less the reference pose's at the agent's phase,
