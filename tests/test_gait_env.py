@@ -101,7 +101,7 @@ def test_normative_reference_option_tracks_the_normative_cycle(spec, reference):
 
 
 def test_fall_terminates_and_restarts(spec, reference):
-    env = _env(spec, reference, alive_reward=0.25)
+    env = _env(spec, reference, alive_reward=0.25, pose_weight=2.0)
     env.reset()
     q = env.sim.torch("joint_q")
     # Agent 1 lies face down: root turned 90 deg about x, pelvis 0.15 m above the ground.

@@ -481,7 +481,7 @@ class GaitEnv(VecEnv):
         fallen = self.fallen()
         # A fall earns nothing: the product of the terms on a falling body would still reward its last pose.
         reward = torch.where(fallen, torch.zeros_like(fallen, dtype=torch.float32),
-                             terms["head"] * terms["velocity"] * terms["step"] * terms["metabolic"] + cfg.alive_reward)
+                             torch.stack(list(terms.values())).prod(0) + cfg.alive_reward)
         self.episode_step += 1
         self.episode_return += reward
         time_out = (self.episode_step >= cfg.horizon) & ~fallen
