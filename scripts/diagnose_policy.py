@@ -70,31 +70,28 @@ ANKLE_PARTS = ("reference", "residual", "feedback", "actual")
 
 
 def right_ankle_parts(env, actions: torch.Tensor) -> torch.Tensor:
-    """The right ankle's target parts and angle (:data:`ANKLE_PARTS`, clinical dorsiflexion [deg]) before the
-    control step that takes ``actions`` [A, actions], [A, 4], as ``GaitEnv.step`` adds them up."""
+    """The right ankle's target parts (``GaitEnv.pd_target_parts``) and angle (:data:`ANKLE_PARTS`, clinical
+    dorsiflexion [deg]) before the control step that takes ``actions`` [A, actions], [A, 4]."""
     column = sagittal_coordinates(env.spec, "R")["ankle"]
-    reference_q, _ = env._reference_pose()
-    cfg = env.config
-    residual = cfg.residual_scale * actions.clamp(-cfg.action_clip, cfg.action_clip)[:, column - 7]
-    feedback = torch.zeros_like(residual)
-    if cfg.balance_feedback:
-        reference_body_q = env._reference_body_q(reference_q) if cfg.stance_ankle_offset == "reference" else None
-        feedback = env.balance.offsets(env.sim.torch("body_q"), env.sim.torch("body_qd"), env._body_mass, env.phase,
-                                       env.target_speed(), env.balance_gains, reference_body_q)[:, column - 7]
-    parts = torch.stack([reference_q[:, column], residual, feedback, env.sim.torch("joint_q")[:, column]], 1)
+    clip = env.config.action_clip
+    reference_q, residual, feedback = env.pd_target_parts(actions.clamp(-clip, clip))
+    parts = torch.stack([reference_q[:, column], residual[:, column - 7], feedback[:, column - 7],
+                         env.sim.torch("joint_q")[:, column]], 1)
     return SAGITTAL["ankle"][1] * torch.rad2deg(parts)
 
 
-def upright_steps(env, act, steps: int, bins: int = 10) -> tuple[torch.Tensor, torch.Tensor, dict[str, int], dict]:
+def upright_steps(env, act, steps: int, ankle_bins: int = 0
+                  ) -> tuple[torch.Tensor, torch.Tensor, dict[str, int], dict | None]:
     """Control steps each agent stays up before its first fall [A], the mean |action| per action dimension
-    over the agents still up after the step [actions], :func:`fall_directions` of the first falls, and the
-    right ankle's :func:`right_ankle_parts` averaged over those agents in ``bins`` bins of the cycle from the
-    right heel strike ({part: [bins]}, NaN where no sample fell)."""
+    over the agents still up after the step [actions], :func:`fall_directions` of the first falls, and, with
+    ``ankle_bins`` > 0, the right ankle's :func:`right_ankle_parts` averaged over those agents in that many bins
+    of the cycle from the right heel strike ({part: [bins]}, NaN where no sample fell; else None)."""
     magnitude = torch.zeros(env.num_actions, device=env.device)
     samples = torch.zeros((), device=env.device)
-    ankle_sum = torch.zeros((bins, len(ANKLE_PARTS)), device=env.device)
-    ankle_count = torch.zeros(bins, device=env.device)
-    heel_strike = env.reference.heel_strike_phase(env.spec, "R")
+    if ankle_bins:
+        ankle_sum = torch.zeros((ankle_bins, len(ANKLE_PARTS)), device=env.device)
+        ankle_count = torch.zeros(ankle_bins, device=env.device)
+        heel_strike = env.reference.heel_strike_phase(env.spec, "R")
     obs = env.reset()
     body_q = env.sim.torch("body_q")  # a view: it follows the simulation
     head, ankles = env.spec.body_index(HEAD_BODY), [env.spec.body_index(b) for b in FOOT_BODIES]
@@ -102,22 +99,26 @@ def upright_steps(env, act, steps: int, bins: int = 10) -> tuple[torch.Tensor, t
 
     def act_and_keep(obs):
         last["actions"] = act(obs)
-        last["ankle"] = right_ankle_parts(env, last["actions"])
-        last["bin"] = (((env.phase - heel_strike) % 1.0) * bins).long().clamp(max=bins - 1)
+        if ankle_bins:
+            last["ankle"] = right_ankle_parts(env, last["actions"])
+            last["bin"] = (((env.phase - heel_strike) % 1.0) * ankle_bins).long().clamp(max=ankle_bins - 1)
         return last["actions"]
 
     def accumulate(up: torch.Tensor) -> None:
         magnitude.add_((last["actions"].abs() * up[:, None]).sum(0))
         samples.add_(up.sum())
-        ankle_sum.index_add_(0, last["bin"], last["ankle"] * up[:, None])
-        ankle_count.index_add_(0, last["bin"], up.float())
+        if ankle_bins:
+            ankle_sum.index_add_(0, last["bin"], last["ankle"] * up[:, None])
+            ankle_count.index_add_(0, last["bin"], up.float())
         # A fallen agent has restarted by now: keep the offset of its last step upright.
         last["offset"] = torch.where(up[:, None], head_offset_from_ankles(body_q, head, ankles), last["offset"])
 
     count = steps_to_first_fall(env, obs, act_and_keep, steps, accumulate)
-    ankle = ankle_sum / ankle_count[:, None]  # 0 / 0: NaN, a bin no upright agent reached
-    return (count, magnitude / samples.clamp(min=1), fall_directions(last["offset"], count < steps),
-            {part: [round(float(x), 2) for x in ankle[:, k]] for k, part in enumerate(ANKLE_PARTS)})
+    ankle = None
+    if ankle_bins:
+        mean = ankle_sum / ankle_count[:, None]  # 0 / 0: NaN, a bin no upright agent reached
+        ankle = {part: [round(float(x), 2) for x in mean[:, k]] for k, part in enumerate(ANKLE_PARTS)}
+    return count, magnitude / samples.clamp(min=1), fall_directions(last["offset"], count < steps), ankle
 
 
 def training_falls_per_agent_s(policy_path: str, spec, reference, layout, agents: int, seconds: float,
@@ -176,7 +177,8 @@ def main(argv=None):
         steps = int(round(args.seconds / env.control_dt))
         act = policy.act_inference if name != "zero_residuals" else (lambda obs: torch.zeros(
             (obs.shape[0], env.num_actions), device=obs.device))
-        count, magnitude, directions, ankle = upright_steps(env, act, steps)
+        # The ankle split of the policy's own rollout only: it costs a feedback evaluation per step.
+        count, magnitude, directions, ankle = upright_steps(env, act, steps, ankle_bins=10 if name == "policy" else 0)
         report[f"{name}_mean_upright_s"] = float(count.float().mean()) * env.control_dt
         report[f"{name}_falls"] = directions
         if name == "policy":

@@ -456,17 +456,26 @@ class GaitEnv(VecEnv):
         else:
             wp.capture_launch(self._graph)
 
+    def pd_target_parts(self, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """What :meth:`step` adds up into the PD targets for clipped ``actions`` [A, actions] in the agents' current
+        state: the reference pose at their phase [A, 57] (its last 50, the targets' reference part), the policy's
+        residual [A, 50] [rad] and the balance feedback [A, 50] [rad] (0 without)."""
+        cfg = self.config
+        reference_q, _ = self._reference_pose()
+        residual = cfg.residual_scale * actions[:, :-1]
+        if not cfg.balance_feedback:
+            return reference_q, residual, torch.zeros_like(residual)
+        reference_body_q = self._reference_body_q(reference_q) if cfg.stance_ankle_offset == "reference" else None
+        feedback = self.balance.offsets(self.sim.torch("body_q"), self.sim.torch("body_qd"), self._body_mass,
+                                        self.phase, self.target_speed(), self.balance_gains, reference_body_q)
+        return reference_q, residual, feedback
+
     def step(self, actions: torch.Tensor):
         """One control step for all agents; returns (obs, rewards [A], dones [A], extras)."""
         cfg = self.config
         actions = torch.clamp(actions, -cfg.action_clip, cfg.action_clip)
-        reference_q, _ = self._reference_pose()
-        target = reference_q[:, 7:] + cfg.residual_scale * actions[:, :-1]
-        if cfg.balance_feedback:
-            reference_body_q = self._reference_body_q(reference_q) if cfg.stance_ankle_offset == "reference" else None
-            target = target + self.balance.offsets(self.sim.torch("body_q"), self.sim.torch("body_qd"), self._body_mass,
-                                                   self.phase, self.target_speed(), self.balance_gains, reference_body_q)
-        wp.to_torch(self.controller.target_q).copy_(target)
+        reference_q, residual, feedback = self.pd_target_parts(actions)
+        wp.to_torch(self.controller.target_q).copy_(reference_q[:, 7:] + residual + feedback)
         self._set_assistance(reference_q)
         self._head_velocity = self.sim.torch("body_qd")[:, self._head, :3].clone()
         self._advance()
