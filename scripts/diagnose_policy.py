@@ -15,14 +15,13 @@ drew them, all strides and cadences, sampled actions, re-conditioning rounds; 2 
 log. As a yardstick for the muscles it also tracks the policy's reference cycle with ideal joint torques (Newton's
 implicit PD actuators at the skeleton file's kp, no muscles, no policy) from the same kind of start. And it
 tells which way the agents fall: forward, backward or sideways, by where the head lies from the midpoint of
-the ankles (heading frame) at each agent's last control step upright. ``--balance-feedback`` runs the policy
-and the zero residuals with that multiple of the tuned balance feedback instead of the policy's own,
-``--stance-ankle-feedback`` with that multiple of its stance-ankle gains, and
-``--reference-sagittal`` with that reference cycle (``normative``: :func:`gaitwarp.gait.angles.normative_reference`),
-the ideal PD tracking too. For the healthy bodies it splits the right ankle's PD target into the reference
-cycle's angle, the policy's residual and the balance feedback, with the ankle's own angle, by tenths of the
-cycle from the right heel strike (``right_ankle_deg_by_cycle_tenth``, clinical dorsiflexion). Prints one
-JSON object.
+the ankles (heading frame) at each agent's last control step upright. ``--env KEY=VALUE`` runs the policy and
+the zero residuals with that :class:`GaitEnvConfig` option instead of the policy's own (e.g.
+``--env balance_feedback=1``, ``--env stance_ankle_feedback=0``; ``--env reference_sagittal=bvh`` runs the ideal
+PD tracking on that cycle too); the replay of the training's episodes keeps the policy's own. For the healthy
+bodies it splits the right ankle's PD target into the reference cycle's angle, the policy's residual and the
+balance feedback, with the ankle's own angle, by tenths of the cycle from the right heel strike
+(``right_ankle_deg_by_cycle_tenth``, clinical dorsiflexion). Prints one JSON object.
 """
 
 from __future__ import annotations
@@ -42,7 +41,7 @@ from gaitwarp.gait.angles import SAGITTAL, sagittal_coordinates  # noqa: E402
 from gaitwarp.learn.checkpoint import load_checkpoint  # noqa: E402
 from gaitwarp.learn.samplers import ConditionSampler  # noqa: E402
 from gaitwarp.sim.conditions import ConditionLayout, Conditions  # noqa: E402
-from gaitwarp.sim.gait_env import (FOOT_BODIES, HEAD_BODY, REFERENCE_SAGITTAL, ideal_pd_steps_to_first_fall,  # noqa: E402
+from gaitwarp.sim.gait_env import (FOOT_BODIES, HEAD_BODY, env_options_from, ideal_pd_steps_to_first_fall,  # noqa: E402
                                    policy_environment, steps_to_first_fall, trained_conditions)
 from gaitwarp.sim.reference_motion import ReferenceMotion  # noqa: E402
 from gaitwarp.sim.rotations import torch_heading, torch_to_heading_frame  # noqa: E402
@@ -144,25 +143,21 @@ def main(argv=None):
     parser.add_argument("--device", default=None)
     parser.add_argument("--agents", type=int, default=24)
     parser.add_argument("--seconds", type=float, default=2.0)
-    parser.add_argument("--balance-feedback", type=float, default=None,
-                        help="multiple of the tuned balance feedback to run with (default: the policy's own)")
-    parser.add_argument("--stance-ankle-feedback", type=float, default=None,
-                        help="multiple of the balance feedback's stance-ankle gains to run with (default: the "
-                             "policy's own)")
-    parser.add_argument("--reference-sagittal", choices=REFERENCE_SAGITTAL, default=None,
-                        help="the reference cycle's sagittal angles to run with (default: the policy's own; the "
-                             "replay of the training's episodes keeps its own)")
+    parser.add_argument("--env", action="append", default=[], metavar="KEY=VALUE",
+                        help="GaitEnvConfig option to run with instead of the policy's own (repeatable)")
     args = parser.parse_args(argv)
     if not os.path.isfile(args.policy):
         parser.error(f"--policy {args.policy!r}: file not found")
+    try:
+        options = env_options_from(args.env)
+    except ValueError as error:
+        parser.error(str(error))
     spec = load_usd_asset()
     reference = ReferenceMotion.from_bvh(spec)
     layout = ConditionLayout.from_spec(spec)
     torch_device = wp.device_to_torch(wp.get_device(args.device))
-    options = {key: value for key, value in (("balance_feedback", args.balance_feedback),
-                                              ("stance_ankle_feedback", args.stance_ankle_feedback),
-                                              ("reference_sagittal", args.reference_sagittal)) if value is not None}
-    report = {"policy": os.path.relpath(os.path.abspath(args.policy), REPO), "agents": args.agents}
+    report = {"policy": os.path.relpath(os.path.abspath(args.policy), REPO), "agents": args.agents,
+              "env_options": options}
     sampler = ConditionSampler(layout, device=torch_device)
     healthy = Conditions.healthy(layout, args.agents, torch_device)
     payload = load_checkpoint(args.policy, map_location="cpu")

@@ -14,7 +14,9 @@ that did not fall, relative stride-length and cycle-duration (cadence) errors of
 agents completed before their first fall (:mod:`gaitwarp.gait.strides`), per grid cell and overall, fraction
 of the healthy gait cycle inside the normative band of Schwartz et al. 2008 for the sagittal hip, knee and
 ankle angles while upright; torch's CPU thread count, as the falls of marginal agents move with it) and
-``reports/policy_joint_angles.png``.
+``reports/policy_joint_angles.png``. ``--env KEY=VALUE`` runs the policy with that :class:`GaitEnvConfig`
+option in place of its own (all three rollouts; the report's ``env_options``), e.g. the shipped weights with
+``--env stance_ankle_feedback=0``: what a training run with that option would start from.
 """
 
 from __future__ import annotations
@@ -38,8 +40,8 @@ from gaitwarp.learn.checkpoint import load_checkpoint  # noqa: E402
 from gaitwarp.learn.ppo import ActorCritic  # noqa: E402
 from gaitwarp.learn.samplers import ConditionSampler  # noqa: E402
 from gaitwarp.sim.conditions import ConditionLayout, Conditions  # noqa: E402
-from gaitwarp.sim.gait_env import (FOOT_BODIES, GaitEnv, policy_environment, steps_to_first_fall,  # noqa: E402
-                                   trained_conditions)
+from gaitwarp.sim.gait_env import (FOOT_BODIES, GaitEnv, env_options_from, policy_environment,  # noqa: E402
+                                   steps_to_first_fall, trained_conditions)
 from gaitwarp.sim.reference_motion import ReferenceMotion  # noqa: E402
 from gaitwarp.sim.usd_asset import load_usd_asset  # noqa: E402
 
@@ -128,9 +130,15 @@ def main(argv=None):
     parser.add_argument("--agents", type=int, default=64, help="agents per healthy grid cell and / 9 x for full range")
     parser.add_argument("--seconds", type=float, default=10.0)
     parser.add_argument("--out", default=os.path.join(REPO, "reports"))
+    parser.add_argument("--env", action="append", default=[], metavar="KEY=VALUE",
+                        help="GaitEnvConfig option to run the policy with instead of its own (repeatable)")
     args = parser.parse_args(argv)
     if not os.path.isfile(args.policy):
         parser.error(f"--policy {args.policy!r}: file not found (train one with scripts/train_policy.py)")
+    try:
+        options = env_options_from(args.env)
+    except ValueError as error:
+        parser.error(str(error))
     spec = load_usd_asset()
     reference = ReferenceMotion.from_bvh(spec)
     layout = ConditionLayout.from_spec(spec)
@@ -143,19 +151,22 @@ def main(argv=None):
     healthy.gait[:] = grid
     sampler = ConditionSampler(layout, device=torch_device)
 
-    env, policy = policy_environment(args.policy, spec, reference, healthy, sampler, device=device.alias)
+    env, policy = policy_environment(args.policy, spec, reference, healthy, sampler, device=device.alias,
+                                     env_options=options)
     fallen_h, fall_time_h, speed_h, activation_h, phases, joint_q, upright, heels = rollout(env, policy, args.seconds)
     strides = stride_errors(env, reference, joint_q, upright, heels, grid.cpu().numpy())
     target_h = env.target_speed().cpu().numpy()
     full = sampler.sample(count, torch.Generator(device=torch_device).manual_seed(7), level=1.0)
-    env_full, _ = policy_environment(args.policy, spec, reference, full, sampler, device=device.alias)
+    env_full, _ = policy_environment(args.policy, spec, reference, full, sampler, device=device.alias,
+                                     env_options=options)
     fallen_f, fall_time_f = rollout(env_full, policy, args.seconds)[:2]
     # Anatomies as the policy's training drew them at the level it reached, on the same grid: how far it
     # walks the bodies it has seen, against the healthy body and the full range that the targets ask for.
     payload = load_checkpoint(args.policy, map_location="cpu")
     trained = trained_conditions(payload, sampler, count, torch.Generator(device=torch_device).manual_seed(11))
     trained.gait[:] = grid
-    env_trained, _ = policy_environment(args.policy, spec, reference, trained, sampler, device=device.alias)
+    env_trained, _ = policy_environment(args.policy, spec, reference, trained, sampler, device=device.alias,
+                                        env_options=options)
     fallen_t, fall_time_t, speed_t = rollout(env_trained, policy, args.seconds)[:3]
 
     # Joint angles of the healthy gait (stride = cadence = 1) up to each agent's first fall (a fallen agent
@@ -174,7 +185,7 @@ def main(argv=None):
         "date": datetime.date.today().isoformat(),
         "checkpoint": os.path.relpath(os.path.abspath(args.policy), REPO),
         "command": "python scripts/eval_policy.py " + " ".join(argv if argv is not None else sys.argv[1:]),
-        "device": device.alias, "seconds": args.seconds, "agents": count,
+        "device": device.alias, "seconds": args.seconds, "agents": count, "env_options": options,
         # A rerun compares only at the same count (reports/policy_training.md, Session 24).
         "torch_threads": torch.get_num_threads(),
         "healthy_fall_rate": float(fallen_h.mean()), "full_range_fall_rate": float(fallen_f.mean()),

@@ -35,7 +35,7 @@ from gaitwarp.learn.muscle_training import MuscleNetworkTrainer, MuscleTrainingC
 from gaitwarp.learn.ppo import PPOConfig, Trainer, TrainerConfig  # noqa: E402
 from gaitwarp.learn.samplers import ConditionSampler, SamplingMode  # noqa: E402
 from gaitwarp.sim.conditions import ConditionLayout  # noqa: E402
-from gaitwarp.sim.gait_env import GaitEnv, GaitEnvConfig, trained_env_options  # noqa: E402
+from gaitwarp.sim.gait_env import GaitEnv, GaitEnvConfig, env_options_from, trained_env_options  # noqa: E402
 from gaitwarp.sim.muscle_control import network_input_size  # noqa: E402
 from gaitwarp.sim.muscle_layout import compute_anchors, compute_moment_arm_layout  # noqa: E402
 from gaitwarp.sim.reference_motion import ReferenceMotion  # noqa: E402
@@ -101,24 +101,11 @@ class _EnvOptions:
 
 def env_config_from(options: list[str], base: dict | None = None) -> GaitEnvConfig:
     """GaitEnvConfig from ``base`` (a saved config, or the defaults) and KEY=VALUE overrides."""
-    values = dict(base or {})
-    defaults = GaitEnvConfig()
-    names = sorted(f.name for f in dataclasses.fields(GaitEnvConfig))
-    for option in options:
-        key, _, value = option.partition("=")
-        if key not in names or not value:
-            raise SystemExit(f"--env {option!r}: expected KEY=VALUE with KEY one of {names}")
-        kind = type(getattr(defaults, key))
-        if kind is bool:  # bool("0") would be True
-            if value.lower() not in ("0", "1", "false", "true"):
-                raise SystemExit(f"--env {option!r}: {key} takes 0, 1, false or true")
-            values[key] = value.lower() in ("1", "true")
-            continue
-        try:
-            values[key] = kind(value)
-        except ValueError:
-            raise SystemExit(f"--env {option!r}: {key} takes a {kind.__name__}") from None
-    return GaitEnvConfig(**values)
+    try:
+        overrides = env_options_from(options)
+    except ValueError as error:
+        raise SystemExit(str(error)) from None
+    return GaitEnvConfig(**{**(base or {}), **overrides})
 
 
 class _MuscleUpdate:

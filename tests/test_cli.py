@@ -165,9 +165,14 @@ def test_train_then_evaluate_from_the_command_line(tmp_path, capsys):
     with pytest.raises(SystemExit):
         cli.main(args + ["--init-muscles-only", "--run", str(tmp_path / "run4")])
     assert "--init-muscles-only needs --init-from" in capsys.readouterr().err
+    capsys.readouterr()
+    with pytest.raises(SystemExit):
+        cli.main(["evaluate", "--policy", str(run / "policy.pt"), "--env", "pose_weight=heavy"])
+    assert "--env 'pose_weight=heavy': pose_weight takes a float" in capsys.readouterr().err
     cli.main(["evaluate", "--policy", str(run / "policy.pt"), "--device", "cpu", "--agents", "1", "--seconds", "0.2",
-              "--out", str(tmp_path / "reports")])
+              "--out", str(tmp_path / "reports"), "--env", "stance_ankle_feedback=0.5"])
     report = json.loads((tmp_path / "reports" / "policy_eval.json").read_text())
+    assert report["env_options"] == {"stance_ankle_feedback": 0.5}
     for key in ("healthy_fall_rate", "full_range_fall_rate", "speed_rel_error", "normative_band_fraction", "checkpoint"):
         assert key in report
     assert report["torch_threads"] == torch.get_num_threads()
@@ -188,13 +193,16 @@ def test_diagnose_policy_compares_the_shipped_policy_with_zero_residuals(capsys)
 
     module = load_script("diagnose_policy")
     module.main(["--policy", str(cli.SHIPPED_POLICY), "--device", "cpu", "--agents", "2", "--seconds", "0.2",
-                 "--balance-feedback", "1", "--reference-sagittal", "bvh", "--stance-ankle-feedback", "0.5"])
+                 "--env", "balance_feedback=1", "--env", "reference_sagittal=bvh",
+                 "--env", "stance_ankle_feedback=0.5"])
     out = capsys.readouterr().out
     report = json.loads(out[out.index("{"):out.rindex("}") + 1])
     for key in ("policy_mean_upright_s", "zero_residuals_mean_upright_s", "trained_anatomies_mean_upright_s",
                 "ideal_pd_mean_upright_s"):
         assert 0.0 <= report[key] <= 0.2 + 1e-6
     assert report["balance_feedback"] == 1.0 and report["stance_ankle_feedback"] == 0.5
+    assert report["env_options"] == {"balance_feedback": 1.0, "reference_sagittal": "bvh",
+                                     "stance_ankle_feedback": 0.5}
     # The shipped policy tracks the normative cycle; the option runs it on the walk's.
     assert load_checkpoint(str(cli.SHIPPED_POLICY))["env_config"]["reference_sagittal"] == "normative"
     assert report["reference_sagittal"] == "bvh"
@@ -271,6 +279,8 @@ def test_env_options_parse_booleans_and_policies_from_before_the_per_agent_curri
     assert (config.stance_ankle_feedback, config.pose_weight) == (0.0, 2.0)
     with pytest.raises(SystemExit, match="curriculum_per_agent takes 0, 1, false or true"):
         module.env_config_from(["curriculum_per_agent=yes"])
+    with pytest.raises(SystemExit, match="expected KEY=VALUE with KEY one of"):
+        module.env_config_from(["stance_ankle=0"])
     # A run recorded without the option drew every agent at one level: resumed, it still does (and asking
     # for per-agent draws is an error); a new run from its policy file draws per agent.
     assert trained_env_options({"alive_reward": 0.2}) == {"curriculum_per_agent": False, "alive_reward": 0.2}

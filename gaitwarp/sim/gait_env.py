@@ -584,6 +584,29 @@ def fallen_agents(sim: Simulator, config: GaitEnvConfig) -> torch.Tensor:
     return low | (sim.torch("diverged") != 0) | ~torch.isfinite(body_q).all(dim=(1, 2))
 
 
+def env_options_from(options: list[str]) -> dict:
+    """:class:`GaitEnvConfig` options from ``KEY=VALUE`` strings (the scripts' ``--env``), each value of its
+    field's type; a bad one raises ValueError naming it and what it takes."""
+    defaults = GaitEnvConfig()
+    names = sorted(f.name for f in dataclasses.fields(GaitEnvConfig))
+    values = {}
+    for option in options:
+        key, _, value = option.partition("=")
+        if key not in names or not value:
+            raise ValueError(f"--env {option!r}: expected KEY=VALUE with KEY one of {names}")
+        kind = type(getattr(defaults, key))
+        if kind is bool:  # bool("0") would be True
+            if value.lower() not in ("0", "1", "false", "true"):
+                raise ValueError(f"--env {option!r}: {key} takes 0, 1, false or true")
+            values[key] = value.lower() in ("1", "true")
+            continue
+        try:
+            values[key] = kind(value)
+        except ValueError:
+            raise ValueError(f"--env {option!r}: {key} takes a {kind.__name__}") from None
+    return values
+
+
 def trained_env_options(env_config: dict) -> dict:
     """The :class:`GaitEnvConfig` options a run was trained with, from the ``env_config`` its export or
     checkpoint recorded: options added since read as their defaults, except those whose default changed
