@@ -72,8 +72,7 @@ def right_ankle_parts(env, actions: torch.Tensor) -> torch.Tensor:
     """The right ankle's target parts (``GaitEnv.pd_target_parts``) and angle (:data:`ANKLE_PARTS`, clinical
     dorsiflexion [deg]) before the control step that takes ``actions`` [A, actions], [A, 4]."""
     column = sagittal_coordinates(env.spec, "R")["ankle"]
-    clip = env.config.action_clip
-    reference_q, residual, feedback = env.pd_target_parts(actions.clamp(-clip, clip))
+    reference_q, residual, feedback = env.pd_target_parts(env.clip_actions(actions))
     parts = torch.stack([reference_q[:, column], residual[:, column - 7], feedback[:, column - 7],
                          env.sim.torch("joint_q")[:, column]], 1)
     return SAGITTAL["ankle"][1] * torch.rad2deg(parts)

@@ -456,10 +456,14 @@ class GaitEnv(VecEnv):
         else:
             wp.capture_launch(self._graph)
 
+    def clip_actions(self, actions: torch.Tensor) -> torch.Tensor:
+        """``actions`` [A, actions] clipped to +-``action_clip``, as :meth:`step` applies them."""
+        return torch.clamp(actions, -self.config.action_clip, self.config.action_clip)
+
     def pd_target_parts(self, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """What :meth:`step` adds up into the PD targets for clipped ``actions`` [A, actions] in the agents' current
-        state: the reference pose at their phase [A, 57] (its last 50, the targets' reference part), the policy's
-        residual [A, 50] [rad] and the balance feedback [A, 50] [rad] (0 without)."""
+        """What :meth:`step` adds up into the PD targets for ``actions`` [A, actions] (:meth:`clip_actions`'s) in
+        the agents' current state: the reference pose at their phase [A, 57] (its last 50, the targets' reference
+        part), the policy's residual [A, 50] [rad] and the balance feedback [A, 50] [rad] (0 without)."""
         cfg = self.config
         reference_q, _ = self._reference_pose()
         residual = cfg.residual_scale * actions[:, :-1]
@@ -473,7 +477,7 @@ class GaitEnv(VecEnv):
     def step(self, actions: torch.Tensor):
         """One control step for all agents; returns (obs, rewards [A], dones [A], extras)."""
         cfg = self.config
-        actions = torch.clamp(actions, -cfg.action_clip, cfg.action_clip)
+        actions = self.clip_actions(actions)
         reference_q, residual, feedback = self.pd_target_parts(actions)
         wp.to_torch(self.controller.target_q).copy_(reference_q[:, 7:] + residual + feedback)
         self._set_assistance(reference_q)
