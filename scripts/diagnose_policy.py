@@ -15,7 +15,10 @@ drew them, all strides and cadences, sampled actions, re-conditioning rounds; 2 
 log. As a yardstick for the muscles it also tracks the policy's reference cycle with ideal joint torques (Newton's
 implicit PD actuators at the skeleton file's kp, no muscles, no policy) from the same kind of start. And it
 tells which way the agents fall: forward, backward or sideways, by where the head lies from the midpoint of
-the ankles (heading frame) at each agent's last control step upright. ``--env KEY=VALUE`` runs the policy and
+the ankles (heading frame) at each agent's last control step upright. Where the full anatomy range stops it:
+the policy also runs on bodies drawn over the full range (``full_range``, stride = cadence = 1) and on healthy
+bodies with one anatomy field drawn over its full range, the rest healthy (``full_range_<field>_only``: the
+skeleton's length scales, femoral torsion, contracture, weakness). ``--env KEY=VALUE`` runs the policy and
 the zero residuals with that :class:`GaitEnvConfig` option instead of the policy's own (e.g.
 ``--env balance_feedback=1``, ``--env stance_ankle_feedback=0``; ``--env reference_sagittal=bvh`` runs the ideal
 PD tracking on that cycle too); the replay of the training's episodes keeps the policy's own. For the healthy
@@ -39,8 +42,8 @@ sys.path.insert(0, REPO)
 
 from gaitwarp.gait.angles import SAGITTAL, sagittal_coordinates  # noqa: E402
 from gaitwarp.learn.checkpoint import load_checkpoint  # noqa: E402
-from gaitwarp.learn.samplers import ConditionSampler  # noqa: E402
-from gaitwarp.sim.conditions import ConditionLayout, Conditions  # noqa: E402
+from gaitwarp.learn.samplers import ANATOMY_FIELDS, ConditionSampler  # noqa: E402
+from gaitwarp.sim.conditions import FIELDS, ConditionLayout, Conditions  # noqa: E402
 from gaitwarp.sim.gait_env import (FOOT_BODIES, HEAD_BODY, env_options_from, ideal_pd_steps_to_first_fall,  # noqa: E402
                                    policy_environment, steps_to_first_fall, trained_conditions)
 from gaitwarp.sim.reference_motion import ReferenceMotion  # noqa: E402
@@ -119,6 +122,15 @@ def upright_steps(env, act, steps: int, ankle_bins: int = 0
     return count, magnitude / samples.clamp(min=1), fall_directions(last["offset"], count < steps), ankle
 
 
+def full_range_anatomy(sampler: ConditionSampler, healthy: Conditions, field: str | None,
+                       generator: torch.Generator) -> Conditions:
+    """``healthy`` [A] with the anatomy field ``field`` (all of them if None) drawn uniformly over its full
+    range; the gait conditions stay ``healthy``'s."""
+    full = sampler.sample(healthy.agent_count, generator, level=1.0)
+    drawn = ANATOMY_FIELDS if field is None else (field,)
+    return Conditions(*(getattr(full if f in drawn else healthy, f) for f in FIELDS))
+
+
 def training_falls_per_agent_s(policy_path: str, spec, reference, layout, agents: int, seconds: float,
                                device: str | None) -> float:
     """Falls per agent and second in the training's episodes of the policy (sampled actions, seeded)."""
@@ -164,7 +176,11 @@ def main(argv=None):
     # healthy ones: a policy that keeps these up but not the healthy ones has not seen healthy bodies.
     trained = trained_conditions(payload, sampler, args.agents, torch.Generator(device=torch_device).manual_seed(5))
     trained.gait[:] = healthy.gait
-    for name, conditions in (("policy", healthy), ("zero_residuals", healthy), ("trained_anatomies", trained)):
+    full_range = [(f"full_range_{field}_only" if field else "full_range",
+                   full_range_anatomy(sampler, healthy, field, torch.Generator(device=torch_device).manual_seed(7)))
+                  for field in (None, *ANATOMY_FIELDS)]
+    for name, conditions in (("policy", healthy), ("zero_residuals", healthy), ("trained_anatomies", trained),
+                             *full_range):
         # The same seed: all start from the same phases.
         env, policy = policy_environment(args.policy, spec, reference, conditions, sampler, device=args.device,
                                          env_options=options)

@@ -197,8 +197,10 @@ def test_diagnose_policy_compares_the_shipped_policy_with_zero_residuals(capsys)
                  "--env", "stance_ankle_feedback=0.5"])
     out = capsys.readouterr().out
     report = json.loads(out[out.index("{"):out.rindex("}") + 1])
-    for key in ("policy_mean_upright_s", "zero_residuals_mean_upright_s", "trained_anatomies_mean_upright_s",
-                "ideal_pd_mean_upright_s"):
+    full_range = ["full_range", "full_range_skeleton_only", "full_range_torsion_only", "full_range_muscle_length_only",
+                  "full_range_muscle_force_only"]
+    for key in ["policy_mean_upright_s", "zero_residuals_mean_upright_s", "trained_anatomies_mean_upright_s",
+                "ideal_pd_mean_upright_s", *(f"{name}_mean_upright_s" for name in full_range)]:
         assert 0.0 <= report[key] <= 0.2 + 1e-6
     assert report["balance_feedback"] == 1.0 and report["stance_ankle_feedback"] == 0.5
     assert report["env_options"] == {"balance_feedback": 1.0, "reference_sagittal": "bvh",
@@ -206,7 +208,8 @@ def test_diagnose_policy_compares_the_shipped_policy_with_zero_residuals(capsys)
     # The shipped policy tracks the normative cycle; the option runs it on the walk's.
     assert load_checkpoint(str(cli.SHIPPED_POLICY))["env_config"]["reference_sagittal"] == "normative"
     assert report["reference_sagittal"] == "bvh"
-    for key in ("policy_falls", "zero_residuals_falls", "trained_anatomies_falls"):  # every agent counted once
+    for key in ["policy_falls", "zero_residuals_falls", "trained_anatomies_falls",  # every agent counted once
+                *(f"{name}_falls" for name in full_range)]:
         assert set(report[key]) == {"forward", "backward", "sideways", "upright"} and sum(report[key].values()) == 2
     assert report["mean_abs_action"] > 0.0
     ankle = report["right_ankle_deg_by_cycle_tenth"]
@@ -232,9 +235,11 @@ def test_right_ankle_parts_add_up_to_the_target_the_step_sets():
     module = load_script("diagnose_policy")
     spec = load_usd_asset()
     layout = ConditionLayout.from_spec(spec)
+    # The shipped policy trained without the stance-ankle term (stance_ankle_feedback=0): with it the
+    # feedback part is not zero, so the sum checks all three parts.
     env, policy = policy_environment(str(cli.SHIPPED_POLICY), spec, ReferenceMotion.from_bvh(spec),
                                      Conditions.healthy(layout, 2, torch.device("cpu")), ConditionSampler(layout),
-                                     device="cpu")
+                                     device="cpu", env_options={"stance_ankle_feedback": 1.0})
     obs = env.reset()
     with torch.no_grad():
         actions = policy.act_inference(obs)
