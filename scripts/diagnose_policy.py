@@ -18,7 +18,9 @@ tells which way the agents fall: forward, backward or sideways, by where the hea
 the ankles (heading frame) at each agent's last control step upright. Where the full anatomy range stops it:
 the policy also runs on bodies drawn over the full range (``full_range``, stride = cadence = 1) and on healthy
 bodies with one anatomy field drawn over its full range, the rest healthy (``full_range_<field>_only``: the
-skeleton's length scales, femoral torsion, contracture, weakness). ``--env KEY=VALUE`` runs the policy and
+skeleton's length scales, femoral torsion, contracture, weakness), and reports for each set of bodies the passive
+muscle torque J^T P in the start poses (``<name>_start_passive_torque``: its largest magnitude over the joints,
+and the DoFs where it is largest). ``--env KEY=VALUE`` runs the policy and
 the zero residuals with that :class:`GaitEnvConfig` option instead of the policy's own (e.g.
 ``--env balance_feedback=1``, ``--env stance_ankle_feedback=0``; ``--env reference_sagittal=bvh`` runs the ideal
 PD tracking on that cycle too); the replay of the training's episodes keeps the policy's own. For the healthy
@@ -81,12 +83,33 @@ def right_ankle_parts(env, actions: torch.Tensor) -> torch.Tensor:
     return SAGITTAL["ankle"][1] * torch.rad2deg(parts)
 
 
+def dof_names(spec) -> list[str]:
+    """A name per DoF of joint_qd: the child body's, with the axis (x, y, z) of a ball joint's, [D]."""
+    names = []
+    for b in range(spec.body_count):
+        count = int(spec.joint_dof_count[b])
+        names += [spec.body_name[b]] if count == 1 else [f"{spec.body_name[b]}.{'xyzuvw'[k]}" for k in range(count)]
+    return names
+
+
+def passive_torque_summary(torque: torch.Tensor, names: list[str]) -> dict:
+    """Passive muscle torque J^T P [N m] of agents [A, D] in a pose: the mean over agents of its largest
+    magnitude over the joints' DoFs, and the three DoFs of the largest mean magnitude. The free root's six rows
+    are left out: the muscles pull the body on itself, and the root is no joint a muscle turns."""
+    magnitude = torque[:, 6:].abs()
+    mean = magnitude.mean(0)
+    top = mean.argsort(descending=True)[:3]
+    return {"mean_largest_Nm": round(float(magnitude.max(1).values.mean()), 1),
+            "largest_dofs_Nm": {names[6 + int(d)]: round(float(mean[d]), 1) for d in top}}
+
+
 def upright_steps(env, act, steps: int, ankle_bins: int = 0
-                  ) -> tuple[torch.Tensor, torch.Tensor, dict[str, int], dict | None]:
+                  ) -> tuple[torch.Tensor, torch.Tensor, dict[str, int], dict | None, torch.Tensor]:
     """Control steps each agent stays up before its first fall [A], the mean |action| per action dimension
-    over the agents still up after the step [actions], :func:`fall_directions` of the first falls, and, with
-    ``ankle_bins`` > 0, the right ankle's :func:`right_ankle_parts` averaged over those agents in that many bins
-    of the cycle from the right heel strike ({part: [bins]}, NaN where no sample fell; else None)."""
+    over the agents still up after the step [actions], :func:`fall_directions` of the first falls, with
+    ``ankle_bins`` > 0 the right ankle's :func:`right_ankle_parts` averaged over those agents in that many bins
+    of the cycle from the right heel strike ({part: [bins]}, NaN where no sample fell; else None), and the
+    passive muscle torque J^T P at the start pose [N m], [A, D]."""
     magnitude = torch.zeros(env.num_actions, device=env.device)
     samples = torch.zeros((), device=env.device)
     if ankle_bins:
@@ -94,6 +117,10 @@ def upright_steps(env, act, steps: int, ankle_bins: int = 0
         ankle_count = torch.zeros(ankle_bins, device=env.device)
         heel_strike = env.reference.heel_strike_phase(env.spec, "R")
     obs = env.reset()
+    # Evaluations only: the first substep recomputes both from the same state.
+    env.sim.eval_muscles()
+    env.sim.eval_jacobians()
+    start_passive = env.sim.torch("jtp").clone()
     body_q = env.sim.torch("body_q")  # a view: it follows the simulation
     head, ankles = env.spec.body_index(HEAD_BODY), [env.spec.body_index(b) for b in FOOT_BODIES]
     last = {"offset": head_offset_from_ankles(body_q, head, ankles)}
@@ -119,7 +146,8 @@ def upright_steps(env, act, steps: int, ankle_bins: int = 0
     if ankle_bins:
         mean = ankle_sum / ankle_count[:, None]  # 0 / 0: NaN, a bin no upright agent reached
         ankle = {part: [round(float(x), 2) for x in mean[:, k]] for k, part in enumerate(ANKLE_PARTS)}
-    return count, magnitude / samples.clamp(min=1), fall_directions(last["offset"], count < steps), ankle
+    return (count, magnitude / samples.clamp(min=1), fall_directions(last["offset"], count < steps), ankle,
+            start_passive)
 
 
 def full_range_anatomy(sampler: ConditionSampler, healthy: Conditions, field: str | None,
@@ -167,6 +195,7 @@ def main(argv=None):
     reference = ReferenceMotion.from_bvh(spec)
     layout = ConditionLayout.from_spec(spec)
     torch_device = wp.device_to_torch(wp.get_device(args.device))
+    names = dof_names(spec)
     report = {"policy": os.path.relpath(os.path.abspath(args.policy), REPO), "agents": args.agents,
               "env_options": options}
     sampler = ConditionSampler(layout, device=torch_device)
@@ -188,9 +217,11 @@ def main(argv=None):
         act = policy.act_inference if name != "zero_residuals" else (lambda obs: torch.zeros(
             (obs.shape[0], env.num_actions), device=obs.device))
         # The ankle split of the policy's own rollout only: it costs a feedback evaluation per step.
-        count, magnitude, directions, ankle = upright_steps(env, act, steps, ankle_bins=10 if name == "policy" else 0)
+        count, magnitude, directions, ankle, passive = upright_steps(env, act, steps,
+                                                                     ankle_bins=10 if name == "policy" else 0)
         report[f"{name}_mean_upright_s"] = float(count.float().mean()) * env.control_dt
         report[f"{name}_falls"] = directions
+        report[f"{name}_start_passive_torque"] = passive_torque_summary(passive, names)
         if name == "policy":
             report["mean_abs_action"] = float(magnitude[:-1].mean())
             report["max_mean_abs_action"] = float(magnitude[:-1].max())

@@ -212,6 +212,11 @@ def test_diagnose_policy_compares_the_shipped_policy_with_zero_residuals(capsys)
                 *(f"{name}_falls" for name in full_range)]:
         assert set(report[key]) == {"forward", "backward", "sideways", "upright"} and sum(report[key].values()) == 2
     assert report["mean_abs_action"] > 0.0
+    # The same start poses: contracture stretches the shortened fibres into their passive range (J^T P, N m;
+    # measured with 24 agents: 276 against 1.3 healthy).
+    passive = {name: report[f"{name}_start_passive_torque"]["mean_largest_Nm"] for name in ["policy", *full_range]}
+    assert passive["full_range_muscle_length_only"] > 10.0 * passive["policy"] > 0.0
+    assert len(report["policy_start_passive_torque"]["largest_dofs_Nm"]) == 3
     ankle = report["right_ankle_deg_by_cycle_tenth"]
     assert set(ankle) == {"reference", "residual", "feedback", "actual"} and all(len(v) == 10 for v in ankle.values())
     assert 0.0 <= report["training_episodes_falls_per_agent_s"] <= 30.0  # at most every agent every step
