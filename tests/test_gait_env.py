@@ -149,9 +149,12 @@ def test_reconditioning_round_touches_only_ended_agents(spec, reference):
 def test_first_and_reconditioned_anatomies_are_drawn_each_at_its_own_level(spec, reference):
     layout = ConditionLayout.from_spec(spec)
     net = MuscleCoordinationNetwork(network_input_size_for(spec), spec.muscle_count, hidden=(32, 32))
-    for per_agent, mean_abs_u_times_blend in ((False, 0.5 * 0.5), (True, 0.5 * 0.25)):
+    # The last: every agent drawn at the top of its per-agent range, which is the one level for all again.
+    for per_agent, top_share, mean_abs_u_times_blend in ((False, 0.0, 0.5 * 0.5), (True, 0.0, 0.5 * 0.25),
+                                                         (True, 1.0, 0.5 * 0.5)):
         env = GaitEnv(spec, 64, reference, net, ConditionSampler(layout), device="cpu", seed=1,
-                      config=GaitEnvConfig(curriculum_per_agent=per_agent), curriculum_level=0.5)
+                      config=GaitEnvConfig(curriculum_per_agent=per_agent, curriculum_top_share=top_share),
+                      curriculum_level=0.5)
         first = env.msm.conditions.torsion.abs()
         env._ended_since_round[:] = True
         env._recondition_ended()
@@ -263,6 +266,8 @@ def test_stance_ankle_offset_from_the_reference_pose(spec, reference):
     assert float((targets["raw"][:, ankles] - targets["relative"][:, ankles]).abs().max()) > 0.01  # [rad]
     with pytest.raises(ValueError, match=r"stance_ankle_offset: 'com' is not one of \('raw', 'reference'\)"):
         _env(spec, reference, stance_ankle_offset="com")
+    with pytest.raises(ValueError, match=r"curriculum_top_share must be in \[0, 1\], got -0.1"):
+        _env(spec, reference, curriculum_top_share=-0.1)
 
 
 def _sided(name):

@@ -75,3 +75,20 @@ def test_level_per_agent_spans_healthy_to_the_level(layout):
     full = s.sample(500, torch.Generator().manual_seed(4), level=1.0, level_per_agent=True)
     assert float(_blend_per_agent(full, layout).max()) > 0.95
     assert torch.all(s.sample(50, torch.Generator().manual_seed(4), level=0.0, level_per_agent=True).skeleton == 1.0)
+
+
+def test_top_share_draws_that_share_at_the_level(layout):
+    s = ConditionSampler(layout)
+    c = s.sample(1000, torch.Generator().manual_seed(4), level=0.6, level_per_agent=True, top_share=0.3)
+    c.validate(layout)
+    blend = _blend_per_agent(c, layout)
+    # The 30 % at 0.6 all read above 0.5 (one level's spread, test_one_level_for_all_leaves_healthy_bodies_out),
+    # and 1 / 6 of the 70 % uniform in [0, 0.6]: 0.3 + 0.7 / 6 = 0.42 (without a share 1 / 6 = 0.17).
+    assert abs(float((blend > 0.5).float().mean()) - 0.42) < 0.04
+    assert float(blend.min()) < 0.01  # the uniform ones still reach healthy
+    # Without a share the draw is the one before the option, value for value.
+    plain = s.sample(50, torch.Generator().manual_seed(4), level=0.6, level_per_agent=True)
+    zero = s.sample(50, torch.Generator().manual_seed(4), level=0.6, level_per_agent=True, top_share=0.0)
+    torch.testing.assert_close(plain.muscle_length, zero.muscle_length, rtol=0, atol=0)
+    with pytest.raises(ValueError, match="top_share"):
+        s.sample(4, level=0.6, level_per_agent=True, top_share=1.5)

@@ -86,6 +86,10 @@ class GaitEnvConfig:
     """Draw each new anatomy at its own curriculum level, uniform in [0, ``curriculum_level``], so that
     every batch drawn includes bodies near healthy (:meth:`ConditionSampler.sample`'s ``level_per_agent``); False:
     every agent at ``curriculum_level`` (policies trained before Session 22)."""
+    curriculum_top_share: float = 0.0
+    """With ``curriculum_per_agent``, the share of new anatomies drawn at ``curriculum_level`` itself rather than
+    uniform below it (:meth:`ConditionSampler.sample`'s ``top_share``), in [0, 1]: the uniform levels put few
+    bodies near the curriculum's, which at level 1 are the full range's."""
     reference_sagittal: str = "bvh"
     """The reference cycle's sagittal hip, knee and ankle angles: ``"bvh"``, the walk's (Generative GaitNet), or
     ``"normative"``, the middle of the normative band (:func:`gaitwarp.gait.angles.normative_reference`; the
@@ -160,6 +164,9 @@ class GaitEnv(VecEnv):
         if self.config.stance_ankle_offset not in STANCE_ANKLE_OFFSETS:
             raise ValueError(f"GaitEnvConfig.stance_ankle_offset: {self.config.stance_ankle_offset!r} is not one of "
                              f"{STANCE_ANKLE_OFFSETS}")
+        if not 0.0 <= self.config.curriculum_top_share <= 1.0:
+            raise ValueError(f"GaitEnvConfig.curriculum_top_share must be in [0, 1], got "
+                             f"{self.config.curriculum_top_share}")
         if self.config.reference_sagittal == "normative":
             reference = normative_reference(spec, reference)
         self.spec, self.reference, self.sampler = spec, reference, sampler
@@ -558,7 +565,8 @@ class GaitEnv(VecEnv):
     def _draw_conditions(self, count: int) -> Conditions:
         """``count`` new conditions from the sampler at the curriculum level (per agent up to it, or all at it)."""
         return self.sampler.sample(count, self.generator, level=self.curriculum_level,
-                                   level_per_agent=self.config.curriculum_per_agent)
+                                   level_per_agent=self.config.curriculum_per_agent,
+                                   top_share=self.config.curriculum_top_share)
 
     def _recondition_ended(self) -> torch.Tensor:
         """Gives the agents that ended since the last round new conditions and restarts them; returns their
@@ -624,9 +632,10 @@ def trained_conditions(payload: dict, sampler: ConditionSampler, count: int,
     """``count`` conditions drawn as an exported policy's (its loaded payload) training drew them at the
     curriculum level it reached, at one level or per agent; the anatomy as the sampler's mode draws it (the
     export does not record the training's)."""
-    per_agent = trained_env_options(payload.get("env_config", {}))["curriculum_per_agent"]
+    options = trained_env_options(payload.get("env_config", {}))
     return sampler.sample(count, generator, level=float(payload.get("curriculum_level", 1.0)),
-                          level_per_agent=per_agent)
+                          level_per_agent=options["curriculum_per_agent"],
+                          top_share=options.get("curriculum_top_share", 0.0))
 
 
 def policy_environment(policy_path: str, spec: MusculoskeletonSpec, reference: ReferenceMotion, conditions: Conditions,
