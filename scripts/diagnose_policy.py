@@ -83,24 +83,26 @@ def right_ankle_parts(env, actions: torch.Tensor) -> torch.Tensor:
     return SAGITTAL["ankle"][1] * torch.rad2deg(parts)
 
 
-def dof_names(spec) -> list[str]:
-    """A name per DoF of joint_qd: the child body's, with the axis (x, y, z) of a ball joint's, [D]."""
+def joint_dof_names(spec) -> list[str]:
+    """A name per DoF of joint_qd after the free root's six: the child body's, with the axis (x, y, z) of a ball
+    joint's, [D - 6]."""
     names = []
-    for b in range(spec.body_count):
+    for b in range(1, spec.body_count):
         count = int(spec.joint_dof_count[b])
-        names += [spec.body_name[b]] if count == 1 else [f"{spec.body_name[b]}.{'xyzuvw'[k]}" for k in range(count)]
+        names += [spec.body_name[b]] if count == 1 else [f"{spec.body_name[b]}.{'xyz'[k]}" for k in range(count)]
     return names
 
 
 def passive_torque_summary(torque: torch.Tensor, names: list[str]) -> dict:
     """Passive muscle torque J^T P [N m] of agents [A, D] in a pose: the mean over agents of its largest
-    magnitude over the joints' DoFs, and the three DoFs of the largest mean magnitude. The free root's six rows
-    are left out: the muscles pull the body on itself, and the root is no joint a muscle turns."""
+    magnitude over the joints' DoFs (``names``, :func:`joint_dof_names`), and the three DoFs of the largest mean
+    magnitude. The free root's six rows are left out: the muscles pull the body on itself, and the root is no
+    joint a muscle turns."""
     magnitude = torque[:, 6:].abs()
     mean = magnitude.mean(0)
     top = mean.argsort(descending=True)[:3]
     return {"mean_largest_Nm": round(float(magnitude.max(1).values.mean()), 1),
-            "largest_dofs_Nm": {names[6 + int(d)]: round(float(mean[d]), 1) for d in top}}
+            "largest_dofs_Nm": {names[int(d)]: round(float(mean[d]), 1) for d in top}}
 
 
 def upright_steps(env, act, steps: int, ankle_bins: int = 0
@@ -117,10 +119,7 @@ def upright_steps(env, act, steps: int, ankle_bins: int = 0
         ankle_count = torch.zeros(ankle_bins, device=env.device)
         heel_strike = env.reference.heel_strike_phase(env.spec, "R")
     obs = env.reset()
-    # Evaluations only: the first substep recomputes both from the same state.
-    env.sim.eval_muscles()
-    env.sim.eval_jacobians()
-    start_passive = env.sim.torch("jtp").clone()
+    start_passive = env.sim.torch("jtp").clone()  # the reset evaluated J^T P in the start poses
     body_q = env.sim.torch("body_q")  # a view: it follows the simulation
     head, ankles = env.spec.body_index(HEAD_BODY), [env.spec.body_index(b) for b in FOOT_BODIES]
     last = {"offset": head_offset_from_ankles(body_q, head, ankles)}
@@ -195,7 +194,7 @@ def main(argv=None):
     reference = ReferenceMotion.from_bvh(spec)
     layout = ConditionLayout.from_spec(spec)
     torch_device = wp.device_to_torch(wp.get_device(args.device))
-    names = dof_names(spec)
+    names = joint_dof_names(spec)
     report = {"policy": os.path.relpath(os.path.abspath(args.policy), REPO), "agents": args.agents,
               "env_options": options}
     sampler = ConditionSampler(layout, device=torch_device)

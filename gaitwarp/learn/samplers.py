@@ -61,7 +61,7 @@ class ConditionSampler:
         if not 0.0 <= level <= 1.0:
             raise ValueError(f"curriculum level must be in [0, 1], got {level}")
         if not 0.0 <= top_share <= 1.0:
-            raise ValueError(f"top_share (GaitEnvConfig.curriculum_top_share) must be in [0, 1], got {top_share}")
+            raise ValueError(f"top_share must be in [0, 1], got {top_share}")
         blend = level * torch.rand((count, 1), generator=generator, device=self.device) if level_per_agent else level
         if level_per_agent and top_share > 0.0:
             # Drawn after the levels, so that without a share the generator's stream is what it was before.

@@ -635,7 +635,7 @@ def trained_conditions(payload: dict, sampler: ConditionSampler, count: int,
     options = trained_env_options(payload.get("env_config", {}))
     return sampler.sample(count, generator, level=float(payload.get("curriculum_level", 1.0)),
                           level_per_agent=options["curriculum_per_agent"],
-                          top_share=options.get("curriculum_top_share", 0.0))
+                          top_share=options.get("curriculum_top_share", GaitEnvConfig.curriculum_top_share))
 
 
 def policy_environment(policy_path: str, spec: MusculoskeletonSpec, reference: ReferenceMotion, conditions: Conditions,
