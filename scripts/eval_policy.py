@@ -8,6 +8,9 @@ Rolls out the deterministic policy for
   full      anatomies sampled uniformly over the full condition range, stride and cadence too
   trained   anatomies drawn as the policy's training drew them at the curriculum level it reached, on the
             healthy grid of stride and cadence (``trained_range``: the bodies it has seen)
+  levels    for each of ``--levels``, anatomies drawn for every agent at that one curriculum level (the blend
+            from healthy, 0, to the full range, 1), on the healthy grid (``level_sweep``: where walking stops
+            between the healthy body and the full range, comparable between policies whatever they trained at)
 for ``--seconds`` of simulated time each, and writes ``reports/policy_eval.json`` (fall rates, mean time
 to the first fall with agents that never fall counted at ``--seconds``, relative speed error of the agents
 that did not fall, relative stride-length and cycle-duration (cadence) errors of the strides the healthy
@@ -132,7 +135,12 @@ def main(argv=None):
     parser.add_argument("--out", default=os.path.join(REPO, "reports"))
     parser.add_argument("--env", action="append", default=[], metavar="KEY=VALUE",
                         help="GaitEnvConfig option to run the policy with instead of its own (repeatable)")
+    parser.add_argument("--levels", type=float, nargs="*", default=[0.25, 0.5, 0.75], metavar="LEVEL",
+                        help="curriculum levels in [0, 1] of the level sweep (none: no sweep)")
     args = parser.parse_args(argv)
+    bad = [level for level in args.levels if not 0.0 <= level <= 1.0]
+    if bad:
+        parser.error(f"--levels {bad[0]}: a curriculum level must be in [0, 1]")
     if not os.path.isfile(args.policy):
         parser.error(f"--policy {args.policy!r}: file not found (train one with scripts/train_policy.py)")
     try:
@@ -168,6 +176,15 @@ def main(argv=None):
     env_trained, _ = policy_environment(args.policy, spec, reference, trained, sampler, device=device.alias,
                                         env_options=options)
     fallen_t, fall_time_t, speed_t = rollout(env_trained, policy, args.seconds)[:3]
+    level_sweep = []
+    for index, level in enumerate(args.levels):
+        drawn = sampler.sample(count, torch.Generator(device=torch_device).manual_seed(13 + index), level=level)
+        drawn.gait[:] = grid
+        env_level, _ = policy_environment(args.policy, spec, reference, drawn, sampler, device=device.alias,
+                                          env_options=options)
+        fallen_l, fall_time_l = rollout(env_level, policy, args.seconds)[:2]
+        level_sweep.append({"curriculum_level": level, "fall_rate": float(fallen_l.mean()),
+                            "mean_time_to_fall_s": float(fall_time_l.mean())})
 
     # Joint angles of the healthy gait (stride = cadence = 1) up to each agent's first fall (a fallen agent
     # restarts), binned by phase into 51 points; a point no upright sample reached is NaN: outside the band.
@@ -201,6 +218,7 @@ def main(argv=None):
                           "fall_rate": float(fallen_t.mean()), "mean_time_to_fall_s": float(fall_time_t.mean()),
                           "speed_rel_error": _speed_rel_error(speed_t, env_trained.target_speed().cpu().numpy(),
                                                               fallen_t)},
+        "level_sweep": level_sweep,
     }
     os.makedirs(args.out, exist_ok=True)
     path = os.path.join(args.out, "policy_eval.json")

@@ -169,8 +169,11 @@ def test_train_then_evaluate_from_the_command_line(tmp_path, capsys):
     with pytest.raises(SystemExit):
         cli.main(["evaluate", "--policy", str(run / "policy.pt"), "--env", "pose_weight=heavy"])
     assert "--env 'pose_weight=heavy': pose_weight takes a float" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        cli.main(["evaluate", "--policy", str(run / "policy.pt"), "--levels", "0.5", "1.5"])
+    assert "--levels 1.5: a curriculum level must be in [0, 1]" in capsys.readouterr().err
     cli.main(["evaluate", "--policy", str(run / "policy.pt"), "--device", "cpu", "--agents", "1", "--seconds", "0.2",
-              "--out", str(tmp_path / "reports"), "--env", "stance_ankle_feedback=0.5"])
+              "--out", str(tmp_path / "reports"), "--env", "stance_ankle_feedback=0.5", "--levels", "0.5"])
     report = json.loads((tmp_path / "reports" / "policy_eval.json").read_text())
     assert report["env_options"] == {"stance_ankle_feedback": 0.5}
     for key in ("healthy_fall_rate", "full_range_fall_rate", "speed_rel_error", "normative_band_fraction", "checkpoint"):
@@ -185,6 +188,10 @@ def test_train_then_evaluate_from_the_command_line(tmp_path, capsys):
     assert trained["level_per_agent"] is True
     assert trained["curriculum_level"] == load_checkpoint(str(run / "policy.pt"))["curriculum_level"]
     assert 0.0 <= trained["fall_rate"] <= 1.0 and 0.0 < trained["mean_time_to_fall_s"] <= 0.2 + 1e-6
+    (swept,) = report["level_sweep"]  # 9 agents, every one at level 0.5
+    assert swept["curriculum_level"] == 0.5
+    assert swept["fall_rate"] * 9 == pytest.approx(round(swept["fall_rate"] * 9))
+    assert 0.0 < swept["mean_time_to_fall_s"] <= 0.2 + 1e-6
 
 
 def test_diagnose_policy_compares_the_shipped_policy_with_zero_residuals(capsys):
