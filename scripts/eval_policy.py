@@ -10,7 +10,8 @@ Rolls out the deterministic policy for
             healthy grid of stride and cadence (``trained_range``: the bodies it has seen)
   levels    for each of ``--levels``, anatomies drawn for every agent at that one curriculum level (the blend
             from healthy, 0, to the full range, 1), on the healthy grid (``level_sweep``: where walking stops
-            between the healthy body and the full range, comparable between policies whatever they trained at)
+            between the healthy body and the full range, comparable between policies whatever they trained at;
+            the i-th level of the list draws with seed 13 + i, so sweeps compare level by level with one list)
 for ``--seconds`` of simulated time each, and writes ``reports/policy_eval.json`` (fall rates, mean time
 to the first fall with agents that never fall counted at ``--seconds``, relative speed error of the agents
 that did not fall, relative stride-length and cycle-duration (cadence) errors of the strides the healthy
@@ -18,7 +19,7 @@ agents completed before their first fall (:mod:`gaitwarp.gait.strides`), per gri
 of the healthy gait cycle inside the normative band of Schwartz et al. 2008 for the sagittal hip, knee and
 ankle angles while upright; torch's CPU thread count, as the falls of marginal agents move with it) and
 ``reports/policy_joint_angles.png``. ``--env KEY=VALUE`` runs the policy with that :class:`GaitEnvConfig`
-option in place of its own (all three rollouts; the report's ``env_options``), e.g. the shipped weights with
+option in place of its own (every rollout; the report's ``env_options``), e.g. the shipped weights with
 ``--env stance_ankle_feedback=0``: what a training run with that option would start from.
 """
 
