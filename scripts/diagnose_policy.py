@@ -149,11 +149,9 @@ def upright_steps(env, act, steps: int, ankle_bins: int = 0
             start_passive)
 
 
-def full_range_anatomy(sampler: ConditionSampler, healthy: Conditions, field: str | None,
-                       generator: torch.Generator) -> Conditions:
-    """``healthy`` [A] with the anatomy field ``field`` (all of them if None) drawn uniformly over its full
-    range; the gait conditions stay ``healthy``'s."""
-    full = sampler.sample(healthy.agent_count, generator, level=1.0)
+def full_range_anatomy(full: Conditions, healthy: Conditions, field: str | None) -> Conditions:
+    """``healthy`` [A] with the anatomy field ``field`` (all of them if None) taken from ``full`` [A], drawn over
+    the full range; the gait conditions stay ``healthy``'s."""
     drawn = ANATOMY_FIELDS if field is None else (field,)
     return Conditions(*(getattr(full if f in drawn else healthy, f) for f in FIELDS))
 
@@ -204,8 +202,9 @@ def main(argv=None):
     # healthy ones: a policy that keeps these up but not the healthy ones has not seen healthy bodies.
     trained = trained_conditions(payload, sampler, args.agents, torch.Generator(device=torch_device).manual_seed(5))
     trained.gait[:] = healthy.gait
-    full_range = [(f"full_range_{field}_only" if field else "full_range",
-                   full_range_anatomy(sampler, healthy, field, torch.Generator(device=torch_device).manual_seed(7)))
+    # One draw over the full range: every set of bodies takes its fields from the same anatomies.
+    full = sampler.sample(args.agents, torch.Generator(device=torch_device).manual_seed(7), level=1.0)
+    full_range = [(f"full_range_{field}_only" if field else "full_range", full_range_anatomy(full, healthy, field))
                   for field in (None, *ANATOMY_FIELDS)]
     for name, conditions in (("policy", healthy), ("zero_residuals", healthy), ("trained_anatomies", trained),
                              *full_range):

@@ -632,10 +632,9 @@ def trained_conditions(payload: dict, sampler: ConditionSampler, count: int,
     """``count`` conditions drawn as an exported policy's (its loaded payload) training drew them at the
     curriculum level it reached, at one level or per agent; the anatomy as the sampler's mode draws it (the
     export does not record the training's)."""
-    options = trained_env_options(payload.get("env_config", {}))
+    config = GaitEnvConfig(**trained_env_options(payload.get("env_config", {})))
     return sampler.sample(count, generator, level=float(payload.get("curriculum_level", 1.0)),
-                          level_per_agent=options["curriculum_per_agent"],
-                          top_share=options.get("curriculum_top_share", GaitEnvConfig.curriculum_top_share))
+                          level_per_agent=config.curriculum_per_agent, top_share=config.curriculum_top_share)
 
 
 def policy_environment(policy_path: str, spec: MusculoskeletonSpec, reference: ReferenceMotion, conditions: Conditions,
