@@ -11,7 +11,8 @@ Rolls out the deterministic policy for
   levels    for each of ``--levels``, anatomies drawn for every agent at that one curriculum level (the blend
             from healthy, 0, to the full range, 1), on the healthy grid (``level_sweep``: where walking stops
             between the healthy body and the full range, comparable between policies whatever they trained at;
-            the i-th level of the list draws with seed 13 + i, so sweeps compare level by level with one list)
+            every level draws with one seed, 13: each agent's body moves along one line from healthy to its
+            full-range draw as the level grows, so the levels differ by the level alone)
 for ``--seconds`` of simulated time each, and writes ``reports/policy_eval.json`` (fall rates, mean time
 to the first fall with agents that never fall counted at ``--seconds``, relative speed error of the agents
 that did not fall, relative stride-length and cycle-duration (cadence) errors of the strides the healthy
@@ -178,8 +179,8 @@ def main(argv=None):
                                         env_options=options)
     fallen_t, fall_time_t, speed_t = rollout(env_trained, policy, args.seconds)[:3]
     level_sweep = []
-    for index, level in enumerate(args.levels):
-        drawn = sampler.sample(count, torch.Generator(device=torch_device).manual_seed(13 + index), level=level)
+    for level in args.levels:
+        drawn = sampler.sample(count, torch.Generator(device=torch_device).manual_seed(13), level=level)
         drawn.gait[:] = grid
         env_level, _ = policy_environment(args.policy, spec, reference, drawn, sampler, device=device.alias,
                                           env_options=options)
