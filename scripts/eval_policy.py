@@ -12,7 +12,7 @@ Rolls out the deterministic policy for
             from healthy, 0, to the full range, 1), on the healthy grid (``level_sweep``: where walking stops
             between the healthy body and the full range, comparable between policies whatever they trained at;
             every level draws with one seed, 13: each agent's body moves along one line from healthy to its
-            full-range draw as the level grows, so the levels differ by the level alone)
+            own level-1 draw as the level grows, so the levels differ by the level alone)
 for ``--seconds`` of simulated time each, and writes ``reports/policy_eval.json`` (fall rates, mean time
 to the first fall with agents that never fall counted at ``--seconds``, relative speed error of the agents
 that did not fall, relative stride-length and cycle-duration (cadence) errors of the strides the healthy
