@@ -20,7 +20,9 @@ the policy also runs on bodies drawn over the full range (``full_range``, stride
 bodies with one anatomy field drawn over its full range, the rest healthy (``full_range_<field>_only``: the
 skeleton's length scales, femoral torsion, contracture, weakness), and reports for each set of bodies the passive
 muscle torque J^T P in the start poses (``<name>_start_passive_torque``: its largest magnitude over the joints,
-and the DoFs where it is largest). ``--env KEY=VALUE`` runs the policy and
+and the DoFs where it is largest) and, where the policy runs, the share of its residual actions at the env's
+``action_clip`` while upright (``<name>_residuals_at_clip_share``: whether their reach binds). ``--env KEY=VALUE``
+runs the policy and
 the zero residuals with that :class:`GaitEnvConfig` option instead of the policy's own (e.g.
 ``--env balance_feedback=1``, ``--env stance_ankle_feedback=0``; ``--env reference_sagittal=bvh`` runs the ideal
 PD tracking on that cycle too); the replay of the training's episodes keeps the policy's own. For the healthy
@@ -108,11 +110,13 @@ def passive_torque_summary(torque: torch.Tensor, names: list[str]) -> dict:
 def upright_steps(env, act, steps: int, ankle_bins: int = 0
                   ) -> tuple[torch.Tensor, torch.Tensor, dict[str, int], dict | None, torch.Tensor]:
     """Control steps each agent stays up before its first fall [A], the mean |action| per action dimension
-    over the agents still up after the step [actions], :func:`fall_directions` of the first falls, with
+    over the agents still up after the step [actions], the share of those actions at ``action_clip`` or beyond
+    (the env clips them there) [actions], :func:`fall_directions` of the first falls, with
     ``ankle_bins`` > 0 the right ankle's :func:`right_ankle_parts` averaged over those agents in that many bins
     of the cycle from the right heel strike ({part: [bins]}, NaN where no sample fell; else None), and the
     passive muscle torque J^T P at the start pose [N m], [A, D]."""
     magnitude = torch.zeros(env.num_actions, device=env.device)
+    at_clip = torch.zeros(env.num_actions, device=env.device)
     samples = torch.zeros((), device=env.device)
     if ankle_bins:
         ankle_sum = torch.zeros((ankle_bins, len(ANKLE_PARTS)), device=env.device)
@@ -133,6 +137,7 @@ def upright_steps(env, act, steps: int, ankle_bins: int = 0
 
     def accumulate(up: torch.Tensor) -> None:
         magnitude.add_((last["actions"].abs() * up[:, None]).sum(0))
+        at_clip.add_(((last["actions"].abs() >= env.config.action_clip) & up[:, None]).sum(0))
         samples.add_(up.sum())
         if ankle_bins:
             ankle_sum.index_add_(0, last["bin"], last["ankle"] * up[:, None])
@@ -145,7 +150,7 @@ def upright_steps(env, act, steps: int, ankle_bins: int = 0
     if ankle_bins:
         mean = ankle_sum / ankle_count[:, None]  # 0 / 0: NaN, a bin no upright agent reached
         ankle = {part: [round(float(x), 2) for x in mean[:, k]] for k, part in enumerate(ANKLE_PARTS)}
-    return (count, magnitude / samples.clamp(min=1), fall_directions(last["offset"], count < steps), ankle,
+    return (count, magnitude / samples.clamp(min=1), at_clip / samples.clamp(min=1), fall_directions(last["offset"], count < steps), ankle,
             start_passive)
 
 
@@ -215,11 +220,13 @@ def main(argv=None):
         act = policy.act_inference if name != "zero_residuals" else (lambda obs: torch.zeros(
             (obs.shape[0], env.num_actions), device=obs.device))
         # The ankle split of the policy's own rollout only: it costs a feedback evaluation per step.
-        count, magnitude, directions, ankle, passive = upright_steps(env, act, steps,
-                                                                     ankle_bins=10 if name == "policy" else 0)
+        count, magnitude, clipped, directions, ankle, passive = upright_steps(
+            env, act, steps, ankle_bins=10 if name == "policy" else 0)
         report[f"{name}_mean_upright_s"] = float(count.float().mean()) * env.control_dt
         report[f"{name}_falls"] = directions
         report[f"{name}_start_passive_torque"] = passive_torque_summary(passive, names)
+        if name != "zero_residuals":  # whether the residuals' reach (action_clip x residual_scale) binds
+            report[f"{name}_residuals_at_clip_share"] = float(clipped[:-1].mean())
         if name == "policy":
             report["mean_abs_action"] = float(magnitude[:-1].mean())
             report["max_mean_abs_action"] = float(magnitude[:-1].max())

@@ -219,6 +219,12 @@ def test_diagnose_policy_compares_the_shipped_policy_with_zero_residuals(capsys)
                 *(f"{name}_falls" for name in full_range)]:
         assert set(report[key]) == {"forward", "backward", "sideways", "upright"} and sum(report[key].values()) == 2
     assert report["mean_abs_action"] > 0.0
+    for name in ["policy", "trained_anatomies", *full_range]:
+        assert 0.0 <= report[f"{name}_residuals_at_clip_share"] <= 1.0
+    assert "zero_residuals_residuals_at_clip_share" not in report  # zero actions: nothing to clip
+    # Markov's inequality per action: the share with |a| >= clip is at most mean |a| / clip.
+    clip = load_checkpoint(str(cli.SHIPPED_POLICY))["env_config"]["action_clip"]
+    assert report["policy_residuals_at_clip_share"] <= report["mean_abs_action"] / clip + 1e-6
     # The same start poses: contracture stretches the shortened fibres into their passive range (J^T P, N m;
     # measured with 24 agents: 276 against 1.3 healthy).
     passive = {name: report[f"{name}_start_passive_torque"]["mean_largest_Nm"] for name in ["policy", *full_range]}
