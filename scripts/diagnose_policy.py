@@ -21,7 +21,8 @@ bodies with one anatomy field drawn over its full range, the rest healthy (``ful
 skeleton's length scales, femoral torsion, contracture, weakness), and reports for each set of bodies the passive
 muscle torque J^T P in the start poses (``<name>_start_passive_torque``: its largest magnitude over the joints,
 and the DoFs where it is largest) and, where the policy runs, the share of its residual actions at the env's
-``action_clip`` while upright (``<name>_residuals_at_clip_share``: whether their reach binds). ``--env KEY=VALUE``
+``action_clip`` while upright (``<name>_residuals_at_clip_share``: whether their reach binds; the three DoFs
+where it binds most, ``<name>_residuals_at_clip_top_dofs``). ``--env KEY=VALUE``
 runs the policy and
 the zero residuals with that :class:`GaitEnvConfig` option instead of the policy's own (e.g.
 ``--env balance_feedback=1``, ``--env stance_ankle_feedback=0``; ``--env reference_sagittal=bvh`` runs the ideal
@@ -227,6 +228,8 @@ def main(argv=None):
         report[f"{name}_start_passive_torque"] = passive_torque_summary(passive, names)
         if name != "zero_residuals":  # whether the residuals' reach (action_clip x residual_scale) binds
             report[f"{name}_residuals_at_clip_share"] = float(clipped[:-1].mean())
+            top = clipped[:-1].argsort(descending=True)[:3]
+            report[f"{name}_residuals_at_clip_top_dofs"] = {names[int(d)]: round(float(clipped[d]), 3) for d in top}
         if name == "policy":
             report["mean_abs_action"] = float(magnitude[:-1].mean())
             report["max_mean_abs_action"] = float(magnitude[:-1].max())

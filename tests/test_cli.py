@@ -221,6 +221,9 @@ def test_diagnose_policy_compares_the_shipped_policy_with_zero_residuals(capsys)
     assert report["mean_abs_action"] > 0.0
     for name in ["policy", "trained_anatomies", *full_range]:
         assert 0.0 <= report[f"{name}_residuals_at_clip_share"] <= 1.0
+        top = report[f"{name}_residuals_at_clip_top_dofs"]  # the largest shares first, the mean at most the top
+        assert len(top) == 3 and list(top.values()) == sorted(top.values(), reverse=True)
+        assert report[f"{name}_residuals_at_clip_share"] <= max(top.values()) + 5e-4  # rounded to 3 places
     assert "zero_residuals_residuals_at_clip_share" not in report  # zero actions: nothing to clip
     # Markov's inequality per action: the share with |a| >= clip is at most mean |a| / clip.
     clip = load_checkpoint(str(cli.SHIPPED_POLICY))["env_config"]["action_clip"]
