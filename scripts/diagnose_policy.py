@@ -22,9 +22,8 @@ skeleton's length scales, femoral torsion, contracture, weakness), and reports f
 muscle torque J^T P in the start poses (``<name>_start_passive_torque``: its largest magnitude over the joints,
 and the DoFs where it is largest) and, where the policy runs, the share of its residual actions at the env's
 ``action_clip`` while upright (``<name>_residuals_at_clip_share``: whether their reach binds; the three DoFs
-where it binds most, ``<name>_residuals_at_clip_top_dofs``). ``--env KEY=VALUE``
-runs the policy and
-the zero residuals with that :class:`GaitEnvConfig` option instead of the policy's own (e.g.
+where it binds most, ``<name>_residuals_at_clip_top_dofs``). ``--env KEY=VALUE`` runs the policy and the zero
+residuals with that :class:`GaitEnvConfig` option instead of the policy's own (e.g.
 ``--env balance_feedback=1``, ``--env stance_ankle_feedback=0``; ``--env reference_sagittal=bvh`` runs the ideal
 PD tracking on that cycle too); the replay of the training's episodes keeps the policy's own. For the healthy
 bodies it splits the right ankle's PD target into the reference cycle's angle, the policy's residual and the
@@ -109,7 +108,7 @@ def passive_torque_summary(torque: torch.Tensor, names: list[str]) -> dict:
 
 
 def upright_steps(env, act, steps: int, ankle_bins: int = 0
-                  ) -> tuple[torch.Tensor, torch.Tensor, dict[str, int], dict | None, torch.Tensor]:
+                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, dict[str, int], dict | None, torch.Tensor]:
     """Control steps each agent stays up before its first fall [A], the mean |action| per action dimension
     over the agents still up after the step [actions], the share of those actions at ``action_clip`` or beyond
     (the env clips them there) [actions], :func:`fall_directions` of the first falls, with
@@ -151,7 +150,8 @@ def upright_steps(env, act, steps: int, ankle_bins: int = 0
     if ankle_bins:
         mean = ankle_sum / ankle_count[:, None]  # 0 / 0: NaN, a bin no upright agent reached
         ankle = {part: [round(float(x), 2) for x in mean[:, k]] for k, part in enumerate(ANKLE_PARTS)}
-    return (count, magnitude / samples.clamp(min=1), at_clip / samples.clamp(min=1), fall_directions(last["offset"], count < steps), ankle,
+    upright = samples.clamp(min=1)
+    return (count, magnitude / upright, at_clip / upright, fall_directions(last["offset"], count < steps), ankle,
             start_passive)
 
 
@@ -223,17 +223,19 @@ def main(argv=None):
         # The ankle split of the policy's own rollout only: it costs a feedback evaluation per step.
         count, magnitude, clipped, directions, ankle, passive = upright_steps(
             env, act, steps, ankle_bins=10 if name == "policy" else 0)
+        # The joints' residuals: the last action speeds up the phase instead.
+        magnitude, clipped = magnitude[:-1], clipped[:-1]
         report[f"{name}_mean_upright_s"] = float(count.float().mean()) * env.control_dt
         report[f"{name}_falls"] = directions
         report[f"{name}_start_passive_torque"] = passive_torque_summary(passive, names)
         if name != "zero_residuals":  # whether the residuals' reach (action_clip x residual_scale) binds
-            report[f"{name}_residuals_at_clip_share"] = float(clipped[:-1].mean())
-            top = clipped[:-1].argsort(descending=True)[:3]
+            report[f"{name}_residuals_at_clip_share"] = float(clipped.mean())
+            top = clipped.argsort(descending=True)[:3]
             report[f"{name}_residuals_at_clip_top_dofs"] = {names[int(d)]: round(float(clipped[d]), 3) for d in top}
         if name == "policy":
-            report["mean_abs_action"] = float(magnitude[:-1].mean())
-            report["max_mean_abs_action"] = float(magnitude[:-1].max())
-            report["mean_abs_residual_rad"] = float(magnitude[:-1].mean()) * env.config.residual_scale
+            report["mean_abs_action"] = float(magnitude.mean())
+            report["max_mean_abs_action"] = float(magnitude.max())
+            report["mean_abs_residual_rad"] = float(magnitude.mean()) * env.config.residual_scale
             report["right_ankle_deg_by_cycle_tenth"] = ankle
     report["balance_feedback"] = env.config.balance_feedback
     report["stance_ankle_feedback"] = env.config.stance_ankle_feedback
