@@ -19,7 +19,10 @@ that did not fall, relative stride-length and cycle-duration (cadence) errors of
 agents completed before their first fall (:mod:`gaitwarp.gait.strides`), per grid cell and overall, fraction
 of the healthy gait cycle inside the normative band of Schwartz et al. 2008 for the sagittal hip, knee and
 ankle angles while upright; torch's CPU thread count, as the falls of marginal agents move with it) and
-``reports/policy_joint_angles.png``. ``--env KEY=VALUE`` runs the policy with that :class:`GaitEnvConfig`
+``reports/policy_joint_angles.png``. For the full range and every level it also tells which bodies cannot hold
+the reference cycle still, their contracted muscles' passive torque beyond what all their muscles pull against
+it (``reference_passive_load``, :mod:`gaitwarp.sim.passive_load`), and the fall rates of those and the others.
+``--env KEY=VALUE`` runs the policy with that :class:`GaitEnvConfig`
 option in place of its own (every rollout; the report's ``env_options``), e.g. the shipped weights with
 ``--env stance_ankle_feedback=0``: what a training run with that option would start from.
 """
@@ -47,10 +50,26 @@ from gaitwarp.learn.samplers import ConditionSampler  # noqa: E402
 from gaitwarp.sim.conditions import ConditionLayout, Conditions  # noqa: E402
 from gaitwarp.sim.gait_env import (FOOT_BODIES, GaitEnv, env_options_from, policy_environment,  # noqa: E402
                                    steps_to_first_fall, trained_conditions)
+from gaitwarp.sim.passive_load import reference_passive_ratio  # noqa: E402
 from gaitwarp.sim.reference_motion import ReferenceMotion  # noqa: E402
 from gaitwarp.sim.usd_asset import load_usd_asset  # noqa: E402
 
 GRID = (0.75, 1.0, 1.25)
+
+
+def reference_passive_load(env: GaitEnv, conditions: Conditions, fallen: np.ndarray) -> dict:
+    """Which of the bodies ``conditions`` [A] cannot hold the cycle the policy tracks (``env.reference``) still:
+    somewhere on it (20 phases) the passive muscle torque at some DoF exceeds what all the muscles at full
+    activation give against it (:func:`gaitwarp.sim.passive_load.reference_passive_ratio`); and how often those
+    and the others fell (``fallen`` [A]; None for an empty group). A policy walks those only off the reference."""
+    ratio = reference_passive_ratio(env.spec, env.reference, conditions, env.msm.condition_layout,
+                                    device=str(env.sim.device))
+    worst = ratio.amax(dim=(0, 2)).cpu().numpy()
+    unholdable = worst > 1.0
+    return {"unholdable_share": float(unholdable.mean()),
+            "median_worst_passive_to_active": float(np.median(worst)),
+            "fall_rate_holdable": float(fallen[~unholdable].mean()) if (~unholdable).any() else None,
+            "fall_rate_unholdable": float(fallen[unholdable].mean()) if unholdable.any() else None}
 
 
 def rollout(env: GaitEnv, policy: ActorCritic, seconds: float):
@@ -186,7 +205,8 @@ def main(argv=None):
                                           env_options=options)
         fallen_l, fall_time_l = rollout(env_level, policy, args.seconds)[:2]
         level_sweep.append({"curriculum_level": level, "fall_rate": float(fallen_l.mean()),
-                            "mean_time_to_fall_s": float(fall_time_l.mean())})
+                            "mean_time_to_fall_s": float(fall_time_l.mean()),
+                            "reference_passive_load": reference_passive_load(env_level, drawn, fallen_l)})
 
     # Joint angles of the healthy gait (stride = cadence = 1) up to each agent's first fall (a fallen agent
     # restarts), binned by phase into 51 points; a point no upright sample reached is NaN: outside the band.
@@ -210,6 +230,7 @@ def main(argv=None):
         "healthy_fall_rate": float(fallen_h.mean()), "full_range_fall_rate": float(fallen_f.mean()),
         "healthy_mean_time_to_fall_s": float(fall_time_h.mean()),
         "full_range_mean_time_to_fall_s": float(fall_time_f.mean()),
+        "full_range_reference_passive_load": reference_passive_load(env_full, full, fallen_f),
         "speed_rel_error": speed_error, "stride_rel_error": strides["stride_rel_error"],
         "cadence_rel_error": strides["cadence_rel_error"], "strides_before_first_fall": strides,
         "normative_band_fraction": fractions,

@@ -1,0 +1,56 @@
+"""Passive muscle load against the muscles' active capacity: whether a body can hold a pose at all.
+
+A contracture shortens a musculotendon's rest length, so in a given pose its fibres are stretched further and
+its passive force J^T P rises. Holding the pose takes active muscle torque against it at every DoF; the most
+the muscles can give there is their torque at full activation on the side that opposes it (each muscle
+at its isometric force-length point in that pose: no fibre velocity). Where the passive torque is larger,
+no activation pattern holds the pose, before gravity, ground contact or the dynamics of the gait ask for more:
+a necessary condition on the pose, per DoF, each DoF taken alone (a muscle that helps at one DoF may hinder at
+another, so the bound is optimistic).
+"""
+
+from __future__ import annotations
+
+import torch
+import warp as wp
+
+from .builder import build_model
+from .conditions import ConditionLayout, Conditions
+from .reference_motion import ReferenceMotion
+from .simulator import Simulator
+from .spec import MusculoskeletonSpec
+
+
+def passive_to_active_ratio(sim: Simulator) -> torch.Tensor:
+    """|J^T P| over the active torque at full activation that opposes it, per agent and joint DoF, [A, D - 6],
+    for ``sim``'s current state (after :meth:`Simulator.eval_jacobians`; its muscles' tensions per unit
+    activation as :meth:`Simulator.eval_muscles` left them). Above 1 no activation pattern holds the pose
+    at that DoF. The free root's six rows are left out: the muscles pull the body on itself there."""
+    jta, jtp = sim.torch("jta"), sim.torch("jtp")
+    entry_dof = wp.to_torch(sim.msm.muscles.entry_dof).long()
+    # Each DoF's active torque at full activation, split by sign: what its muscles can turn it either way.
+    positive = torch.zeros_like(jtp).index_add_(1, entry_dof, jta.clamp(min=0.0))
+    negative = torch.zeros_like(jtp).index_add_(1, entry_dof, jta.clamp(max=0.0))
+    opposing = torch.where(jtp > 0.0, -negative, positive)
+    ratio = jtp.abs() / opposing.clamp(min=torch.finfo(jtp.dtype).tiny)
+    # A DoF no muscle crosses carries no passive torque either: 0, not 0 / 0.
+    return torch.where(jtp == 0.0, torch.zeros_like(ratio), ratio)[:, 6:]
+
+
+def reference_passive_ratio(spec: MusculoskeletonSpec, reference: ReferenceMotion, conditions: Conditions,
+                            layout: ConditionLayout, *, phases: int = 20, device: str | None = None) -> torch.Tensor:
+    """:func:`passive_to_active_ratio` of each agent's body (``conditions`` [A]) held still in the poses of
+    ``reference`` at ``phases`` evenly spaced phases of the cycle, on its own skeleton, stride and cadence,
+    [phases, A, D - 6]."""
+    if phases < 1:
+        raise ValueError(f"phases must be >= 1, got {phases}")
+    sim = Simulator(build_model(spec, conditions.agent_count, device=device, conditions=conditions))
+    torch_device = wp.device_to_torch(sim.device)
+    ratios = []
+    for k in range(phases):
+        phase = torch.full((conditions.agent_count,), k / phases, device=torch_device)
+        q, qd = reference.pose_for_conditions(phase, conditions, layout.skeleton_names)
+        sim.reset(joint_q=q, joint_qd=torch.zeros_like(qd))  # still: isometric force-length points
+        sim.eval_jacobians()
+        ratios.append(passive_to_active_ratio(sim).clone())
+    return torch.stack(ratios)
