@@ -192,6 +192,14 @@ def test_train_then_evaluate_from_the_command_line(tmp_path, capsys):
     assert swept["curriculum_level"] == 0.5
     assert swept["fall_rate"] * 9 == pytest.approx(round(swept["fall_rate"] * 9))
     assert 0.0 < swept["mean_time_to_fall_s"] <= 0.2 + 1e-6
+    # Over the full range every body carries contracture beyond what its muscles hold somewhere on the cycle
+    # (gaitwarp.sim.passive_load); halfway from healthy, none does. The split's fall rates add up to the set's.
+    full = report["full_range_reference_passive_load"]
+    assert full["unholdable_share"] == 1.0 and full["fall_rate_holdable"] is None
+    assert full["fall_rate_unholdable"] == report["full_range_fall_rate"] and full["median_worst_passive_to_active"] > 1.0
+    half = swept["reference_passive_load"]
+    assert half["unholdable_share"] == 0.0 and half["fall_rate_unholdable"] is None
+    assert half["fall_rate_holdable"] == swept["fall_rate"] and 0.0 < half["median_worst_passive_to_active"] < 1.0
 
 
 def test_diagnose_policy_compares_the_shipped_policy_with_zero_residuals(capsys):
