@@ -58,12 +58,13 @@ GRID = (0.75, 1.0, 1.25)
 
 
 def reference_passive_load(env: GaitEnv, conditions: Conditions, fallen: np.ndarray) -> dict:
-    """Which of the bodies ``conditions`` [A] cannot hold the cycle the policy tracks (``env.reference``) still:
+    """Which of the bodies ``conditions`` [A] cannot hold the cycle the policy tracks (``env.reference``, bent by
+    ``env.reference_offset``) still:
     somewhere on it (20 phases) the passive muscle torque at some DoF exceeds what all the muscles at full
     activation give against it (:func:`gaitwarp.sim.passive_load.reference_passive_ratio`); and how often those
     and the others fell (``fallen`` [A]; None for an empty group). A policy walks those only off the reference."""
     ratio = reference_passive_ratio(env.spec, env.reference, conditions, env.msm.condition_layout,
-                                    device=str(env.sim.device))
+                                    offset_at=env.reference_offset, device=str(env.sim.device))
     worst = ratio.amax(dim=(0, 2)).cpu().numpy()
     unholdable = worst > 1.0
     return {"unholdable_share": float(unholdable.mean()),

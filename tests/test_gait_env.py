@@ -14,8 +14,9 @@ from gaitwarp.learn.ppo import Trainer, TrainerConfig
 from gaitwarp.learn.samplers import ConditionSampler
 from gaitwarp.sim.conditions import FIELDS, ConditionLayout
 from gaitwarp.sim.balance import GAIN_NAMES, TUNED_GAINS
-from gaitwarp.sim.gait_env import GaitEnv, GaitEnvConfig
+from gaitwarp.sim.gait_env import HOLDING_OFFSETS, HOLDING_PHASES, GaitEnv, GaitEnvConfig
 from gaitwarp.sim.muscle_control import network_input_size
+from gaitwarp.sim.passive_load import reference_passive_ratio
 from gaitwarp.sim.reference_motion import ReferenceMotion, mirror_joint_q
 
 
@@ -323,3 +324,53 @@ def test_mirror_maps_match_the_simulated_mirror_image(spec, reference):
     env.reference = ReferenceMotion.from_bvh(spec, symmetric=False)  # the capture as it is: no mirror map
     with pytest.raises(ValueError, match="not its own mirror image"):
         env.mirror_maps()
+
+
+
+def test_holding_ratio_bends_only_a_contracted_ankle_into_poses_it_can_hold(spec, reference):
+    # Agent 1's right calf muscles at their shortest rest lengths (an equinus): the reference ankle cannot be
+    # held anywhere on the cycle (tests/test_passive_load.py), so at each of the holding phases that agent's
+    # right ankle reference moves by the smallest offset that brings the ankle's passive load within the ratio
+    # (plantar flexion), all of its other coordinates and the healthy agent's staying as they were; the
+    # environment restarts agents on the bent cycle.
+    layout = ConditionLayout.from_spec(spec)
+    conditions = ConditionSampler(layout).sample(2, torch.Generator().manual_seed(0), level=0.0)
+    for name in ("Gastrocnemius_Lateral_Head", "Gastrocnemius_Medial_Head", "Soleus", "Soleus1"):
+        m = spec.muscle_index(f"R_{name}")
+        conditions.muscle_length[1, m] = float(layout.lower["muscle_length"][m])
+    torch.manual_seed(0)
+    net = MuscleCoordinationNetwork(network_input_size_for(spec), spec.muscle_count, hidden=(32, 32))
+    env = GaitEnv(spec, 2, reference, net, ConditionSampler(layout), device="cpu", conditions=conditions,
+                  config=GaitEnvConfig(reference_holding_ratio=0.5, reference_sagittal="normative"))
+    ankle = sagittal_coordinates(spec, "R")["ankle"]
+    offset = torch.stack([env.reference_offset(torch.full((2,), k / HOLDING_PHASES)) for k in range(HOLDING_PHASES)])
+    assert torch.count_nonzero(offset[:, 0]) == 0
+    assert torch.count_nonzero(offset[:, 1, :ankle]) == 0 and torch.count_nonzero(offset[:, 1, ankle + 1:]) == 0
+    bend = offset[:, 1, ankle]
+    assert torch.all(bend > 0.0) and torch.all(bend <= max(HOLDING_OFFSETS) + 1e-6)  # plantar flexion everywhere
+
+    def ankle_load(bent):
+        ratio = reference_passive_ratio(spec, env.reference, conditions, layout, phases=HOLDING_PHASES,
+                                        offset_at=bent, device="cpu")
+        return ratio[:, 1, ankle - 7]
+
+    held = ankle_load(env.reference_offset)
+    assert torch.all((held <= 0.5) | torch.isclose(bend, torch.tensor(max(HOLDING_OFFSETS))))
+    assert int((held <= 0.5).sum()) >= HOLDING_PHASES // 2
+
+    def one_step_less(phase):  # the bend 0.1 rad smaller at every holding phase
+        less = env.reference_offset(phase).clone()
+        less[1, ankle] -= 0.1
+        return less
+
+    short = ankle_load(one_step_less)
+    assert torch.all(short[held <= 0.5] > 0.5)  # the smallest offset that holds
+    # Between the holding phases the bend is linear in the phase.
+    half = env.reference_offset(torch.full((2,), 0.5 / HOLDING_PHASES))[1, ankle]
+    torch.testing.assert_close(half, 0.5 * (bend[0] + bend[1]))
+    env.reset()
+    q, _ = env.reference.pose_for_conditions(env.phase, conditions, layout.skeleton_names)
+    torch.testing.assert_close(env.sim.torch("joint_q")[:, 7:], (q + env.reference_offset(env.phase))[:, 7:],
+                               atol=1e-5, rtol=0.0)
+    with pytest.raises(ValueError, match="reference_holding_ratio must be >= 0"):
+        _env(spec, reference, n=1, reference_holding_ratio=-0.5)

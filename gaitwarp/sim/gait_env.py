@@ -32,6 +32,7 @@ from .builder import build_model
 from .conditions import FIELDS, Conditions
 from .balance import GAIN_NAMES, TUNED_GAINS, BalanceFeedback
 from .muscle_control import MuscleNetworkController
+from .passive_load import holding_offsets
 from .reference_motion import ReferenceMotion, leg_scale, mirror_body_map, mirror_joint_q, mirror_name
 from .rotations import torch_heading, torch_quat_rotate, torch_quat_to_matrix, torch_to_heading_frame
 from .simulator import Simulator, SimulatorConfig
@@ -42,6 +43,10 @@ HEAD_BODY = "Head"
 REFERENCE_SAGITTAL = ("bvh", "normative")
 """Values of :attr:`GaitEnvConfig.reference_sagittal`."""
 STANCE_ANKLE_OFFSETS = ("raw", "reference")
+HOLDING_OFFSETS = tuple(0.1 * k for k in range(-8, 9))
+"""Candidate offsets [rad] of :attr:`GaitEnvConfig.reference_holding_ratio`: -0.8 to 0.8 in 0.1 steps."""
+HOLDING_PHASES = 10
+"""Phases of the cycle at which :attr:`GaitEnvConfig.reference_holding_ratio` finds its offsets."""
 """Values of :attr:`GaitEnvConfig.stance_ankle_offset`."""
 STANCE_ANKLE_GAINS = [i for i, name in enumerate(GAIN_NAMES) if name.startswith("stance_ankle")]
 """Columns of the balance gains that :attr:`GaitEnvConfig.stance_ankle_feedback` scales."""
@@ -94,6 +99,14 @@ class GaitEnvConfig:
     """The reference cycle's sagittal hip, knee and ankle angles: ``"bvh"``, the walk's (Generative GaitNet), or
     ``"normative"``, the middle of the normative band (:func:`gaitwarp.gait.angles.normative_reference`; the
     rest of the pose is the walk's)."""
+    reference_holding_ratio: float = 0.0
+    """Bend each body's reference cycle into poses its muscles can hold: offsets of the sagittal ankle, knee and
+    hip angles (ankles first) at :data:`HOLDING_PHASES` phases, each the smallest of :data:`HOLDING_OFFSETS` at
+    which the passive muscle torque at that DoF is within this share of the active torque at full activation
+    that opposes it (:func:`gaitwarp.sim.passive_load.holding_offsets`), found for every new anatomy and
+    interpolated over the phase (:meth:`GaitEnv.reference_offset`; the reference velocities stay unbent). 0:
+    the reference as it is, which a body with contracture near the full range cannot hold still anywhere on
+    the cycle (``eval_policy.py``'s ``reference_passive_load``)."""
     velocity_window: float = 1.0
     """Time constant [s] of the running average of forward velocity that the velocity reward reads."""
     head_acceleration_weight: float = 0.02
@@ -167,6 +180,9 @@ class GaitEnv(VecEnv):
         if not 0.0 <= self.config.curriculum_top_share <= 1.0:
             raise ValueError(f"GaitEnvConfig.curriculum_top_share must be in [0, 1], got "
                              f"{self.config.curriculum_top_share}")
+        if self.config.reference_holding_ratio < 0.0:
+            raise ValueError(f"GaitEnvConfig.reference_holding_ratio must be >= 0 (0: the reference unbent), got "
+                             f"{self.config.reference_holding_ratio}")
         if self.config.reference_sagittal == "normative":
             reference = normative_reference(spec, reference)
         self.spec, self.reference, self.sampler = spec, reference, sampler
@@ -234,6 +250,13 @@ class GaitEnv(VecEnv):
         self.assistance_level = assistance_level
         self._graph = None
         self._cycle_spread = None
+        self._holding_offset = None
+        """Offsets [rad] of each agent's reference coordinates at :data:`HOLDING_PHASES` phases, [phases, A,
+        coords] (``reference_holding_ratio``; None without)."""
+        if self.config.reference_holding_ratio > 0.0:
+            # A second state of the same model, to try poses in without touching the agents' own.
+            self._holding_sim = Simulator(self.msm, sim_config)
+            self._holding_offset = self._holding_offsets()
         self.muscle_tuple_sink = None
         """If set, called after every control step with the muscle network's last input rows [A, N + D - 6]
         (the tuples the network is regressed on)."""
@@ -352,7 +375,32 @@ class GaitEnv(VecEnv):
     # --- reward and termination ------------------------------------------------------------------------------
     def _reference_pose(self):
         stride, cadence, global_scale, leg_scale = self._gait_scales()
-        return self.reference.pose(self.phase, stride, cadence, global_scale, leg_scale)
+        q, qd = self.reference.pose(self.phase, stride, cadence, global_scale, leg_scale)
+        if self._holding_offset is not None:
+            q = q + self.reference_offset(self.phase)
+        return q, qd
+
+    def reference_offset(self, phase: torch.Tensor) -> torch.Tensor:
+        """The bend of each agent's reference cycle at ``phase`` [A] (cycles), [A, coords] [rad]: its
+        ``reference_holding_ratio`` offsets, linear between their phases (0 without)."""
+        if self._holding_offset is None:
+            return torch.zeros_like(wp.to_torch(self.msm.model.joint_q).view(self.num_envs, -1))
+        count = self._holding_offset.shape[0]
+        position = (phase % 1.0) * count
+        below = position.floor()
+        weight = (position - below)[:, None]
+        below = below.long() % count
+        agents = torch.arange(self.num_envs, device=self.device)
+        return ((1.0 - weight) * self._holding_offset[below, agents]
+                + weight * self._holding_offset[(below + 1) % count, agents])
+
+    def _holding_offsets(self) -> torch.Tensor:
+        """The ``reference_holding_ratio`` offsets of every agent's current anatomy, [phases, A, coords]."""
+        groups = [[sagittal_coordinates(self.spec, side)[joint] for side in ("R", "L")]
+                  for joint in ("ankle", "knee", "hip")]
+        return holding_offsets(self._holding_sim, self.reference, groups,
+                               threshold=self.config.reference_holding_ratio,
+                               candidates=torch.tensor(HOLDING_OFFSETS, device=self.device), phases=HOLDING_PHASES)
 
     def _reference_body_q(self, reference_q: torch.Tensor) -> torch.Tensor:
         """Body poses [A, B, 7] of the reference joint coordinates [A, 57] on each agent's own skeleton (a view of
@@ -549,6 +597,8 @@ class GaitEnv(VecEnv):
         phase = torch.rand(A, generator=self.generator, device=self.device)
         stride, cadence, global_scale, leg = self._gait_scales()
         q, qd = self.reference.pose(phase, stride, cadence, global_scale, leg)
+        if self._holding_offset is not None:
+            q = q + self.reference_offset(phase)
 
         def noise(scale):
             return scale * torch.randn((A, scale.shape[-1]), generator=self.generator, device=self.device)
@@ -578,6 +628,8 @@ class GaitEnv(VecEnv):
             return mask
         conditions = self._draw_conditions(ids.numel())
         self.sim.set_conditions(conditions.to(self.device), ids)
+        if self.config.reference_holding_ratio > 0.0:
+            self._holding_offset = torch.where(mask[None, :, None], self._holding_offsets(), self._holding_offset)
         self._restart(mask)
         return mask
 

@@ -11,6 +11,8 @@ another, so the bound is optimistic).
 
 from __future__ import annotations
 
+from typing import Callable
+
 import torch
 import warp as wp
 
@@ -38,9 +40,12 @@ def passive_to_active_ratio(sim: Simulator) -> torch.Tensor:
 
 
 def reference_passive_ratio(spec: MusculoskeletonSpec, reference: ReferenceMotion, conditions: Conditions,
-                            layout: ConditionLayout, *, phases: int = 20, device: str | None = None) -> torch.Tensor:
+                            layout: ConditionLayout, *, phases: int = 20,
+                            offset_at: Callable[[torch.Tensor], torch.Tensor] | None = None,
+                            device: str | None = None) -> torch.Tensor:
     """:func:`passive_to_active_ratio` of each agent's body (``conditions`` [A]) held still in the poses of
-    ``reference`` at ``phases`` evenly spaced phases of the cycle, on its own skeleton, stride and cadence,
+    ``reference`` at ``phases`` evenly spaced phases of the cycle, on its own skeleton, stride and cadence, bent
+    by ``offset_at(phase [A])`` [A, coords] (rad; :meth:`GaitEnv.reference_offset`) if given,
     [phases, A, D - 6]."""
     if phases < 1:
         raise ValueError(f"phases must be >= 1, got {phases}")
@@ -50,7 +55,47 @@ def reference_passive_ratio(spec: MusculoskeletonSpec, reference: ReferenceMotio
     for k in range(phases):
         phase = torch.full((conditions.agent_count,), k / phases, device=torch_device)
         q, qd = reference.pose_for_conditions(phase, conditions, layout.skeleton_names)
+        if offset_at is not None:
+            q = q + offset_at(phase.to(q.device))
         sim.reset(joint_q=q, joint_qd=torch.zeros_like(qd))  # still: isometric force-length points
         sim.eval_jacobians()
         ratios.append(passive_to_active_ratio(sim).clone())
     return torch.stack(ratios)
+
+
+
+def holding_offsets(sim: Simulator, reference: ReferenceMotion, coordinate_groups: list[list[int]], *,
+                    threshold: float, candidates: torch.Tensor, phases: int) -> torch.Tensor:
+    """Offsets [rad] of the reference's coordinates that let each of ``sim``'s bodies (its model's conditions)
+    hold the cycle, at ``phases`` evenly spaced phases of it, [phases, A, coords] (0 but at the grouped
+    coordinates).
+
+    For each group of coordinates in turn (both ankles, then both knees, then both hips: distal first, as each
+    two-joint muscle couples a joint to the next one up), with the offsets found so far applied, each
+    coordinate takes at each phase the candidate offset of the smallest magnitude (``candidates`` [K], rad) at
+    which the :func:`passive_to_active_ratio` of its DoF is at most ``threshold``; where none is, the candidate
+    of the smallest load. Per phase, so that a contracted calf bends the ankle where the cycle dorsiflexes it and
+    leaves the swing's plantar flexion alone. Overwrites ``sim``'s state."""
+    msm = sim.msm
+    A, torch_device = msm.agent_count, wp.device_to_torch(sim.device)
+    candidates = candidates.to(torch_device)
+    candidates = candidates[candidates.abs().argsort(stable=True)]  # the first that holds is the smallest
+    poses = torch.stack([reference.pose_for_conditions(torch.full((A,), k / phases, device=torch_device),
+                                                       msm.conditions, msm.condition_layout.skeleton_names)[0]
+                         for k in range(phases)])
+    offset = torch.zeros_like(poses)
+    for group in coordinate_groups:
+        dofs = torch.tensor(group, device=torch_device) - 7  # coordinates count the root's 7, DoFs here none
+        load = torch.empty((candidates.shape[0], phases, A, len(group)), device=torch_device)
+        for c, candidate in enumerate(candidates):
+            for k in range(phases):
+                q = poses[k] + offset[k]
+                q[:, group] += candidate
+                sim.reset(joint_q=q)
+                sim.eval_jacobians()
+                load[c, k] = passive_to_active_ratio(sim)[:, dofs]
+        holds = load <= threshold
+        # The first candidate that holds (argmax of a bool picks the first True); with none, the least loaded.
+        pick = torch.where(holds.any(0), holds.int().argmax(0), load.argmin(0))
+        offset[:, :, group] = candidates[pick]
+    return offset
