@@ -43,11 +43,11 @@ HEAD_BODY = "Head"
 REFERENCE_SAGITTAL = ("bvh", "normative")
 """Values of :attr:`GaitEnvConfig.reference_sagittal`."""
 STANCE_ANKLE_OFFSETS = ("raw", "reference")
+"""Values of :attr:`GaitEnvConfig.stance_ankle_offset`."""
 HOLDING_OFFSETS = tuple(0.1 * k for k in range(-8, 9))
 """Candidate offsets [rad] of :attr:`GaitEnvConfig.reference_holding_ratio`: -0.8 to 0.8 in 0.1 steps."""
 HOLDING_PHASES = 10
 """Phases of the cycle at which :attr:`GaitEnvConfig.reference_holding_ratio` finds its offsets."""
-"""Values of :attr:`GaitEnvConfig.stance_ankle_offset`."""
 STANCE_ANKLE_GAINS = [i for i, name in enumerate(GAIN_NAMES) if name.startswith("stance_ankle")]
 """Columns of the balance gains that :attr:`GaitEnvConfig.stance_ankle_feedback` scales."""
 

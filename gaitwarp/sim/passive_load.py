@@ -63,7 +63,6 @@ def reference_passive_ratio(spec: MusculoskeletonSpec, reference: ReferenceMotio
     return torch.stack(ratios)
 
 
-
 def holding_offsets(sim: Simulator, reference: ReferenceMotion, coordinate_groups: list[list[int]], *,
                     threshold: float, candidates: torch.Tensor, phases: int) -> torch.Tensor:
     """Offsets [rad] of the reference's coordinates that let each of ``sim``'s bodies (its model's conditions)
@@ -73,8 +72,8 @@ def holding_offsets(sim: Simulator, reference: ReferenceMotion, coordinate_group
     For each group of coordinates in turn (both ankles, then both knees, then both hips: distal first, as each
     two-joint muscle couples a joint to the next one up), with the offsets found so far applied, each
     coordinate takes at each phase the candidate offset of the smallest magnitude (``candidates`` [K], rad) at
-    which the :func:`passive_to_active_ratio` of its DoF is at most ``threshold``; where none is, the candidate
-    of the smallest load. Per phase, so that a contracted calf bends the ankle where the cycle dorsiflexes it and
+    which the :func:`passive_to_active_ratio` of its DoF is at most ``threshold`` (of two, the one listed
+    first); where none is, the candidate of the smallest load. Per phase, so that a contracted calf bends the ankle where the cycle dorsiflexes it and
     leaves the swing's plantar flexion alone. Overwrites ``sim``'s state."""
     msm = sim.msm
     A, torch_device = msm.agent_count, wp.device_to_torch(sim.device)
