@@ -52,19 +52,20 @@ from gaitwarp.sim.gait_env import (FOOT_BODIES, GaitEnv, env_options_from, polic
                                    steps_to_first_fall, trained_conditions)
 from gaitwarp.sim.passive_load import reference_passive_ratio  # noqa: E402
 from gaitwarp.sim.reference_motion import ReferenceMotion  # noqa: E402
+from gaitwarp.sim.simulator import Simulator  # noqa: E402
 from gaitwarp.sim.usd_asset import load_usd_asset  # noqa: E402
 
 GRID = (0.75, 1.0, 1.25)
 
 
-def reference_passive_load(env: GaitEnv, conditions: Conditions, fallen: np.ndarray) -> dict:
-    """Which of the bodies ``conditions`` [A] cannot hold the cycle the policy tracks (``env.reference``, bent by
-    ``env.reference_offset``) still:
-    somewhere on it (20 phases) the passive muscle torque at some DoF exceeds what all the muscles at full
-    activation give against it (:func:`gaitwarp.sim.passive_load.reference_passive_ratio`); and how often those
-    and the others fell (``fallen`` [A]; None for an empty group). A policy walks those only off the reference."""
-    ratio = reference_passive_ratio(env.spec, env.reference, conditions, env.msm.condition_layout,
-                                    offset_at=env.reference_offset, device=str(env.sim.device))
+def reference_passive_load(env: GaitEnv, fallen: np.ndarray) -> dict:
+    """Which of the env's bodies [A] cannot hold the cycle the policy tracks (``env.reference``, bent by
+    ``env.reference_offset``) still: somewhere on it (20 phases) the passive muscle torque at some DoF exceeds
+    what all the muscles at full activation give against it
+    (:func:`gaitwarp.sim.passive_load.reference_passive_ratio`); and how often those and the others fell
+    (``fallen`` [A]; None for an empty group). A policy walks those only off the reference."""
+    # A second state of the env's own model (its bodies), to hold the poses in.
+    ratio = reference_passive_ratio(Simulator(env.msm), env.reference, offset_at=env.reference_offset)
     worst = ratio.amax(dim=(0, 2)).cpu().numpy()
     unholdable = worst > 1.0
     return {"unholdable_share": float(unholdable.mean()),
@@ -207,7 +208,7 @@ def main(argv=None):
         fallen_l, fall_time_l = rollout(env_level, policy, args.seconds)[:2]
         level_sweep.append({"curriculum_level": level, "fall_rate": float(fallen_l.mean()),
                             "mean_time_to_fall_s": float(fall_time_l.mean()),
-                            "reference_passive_load": reference_passive_load(env_level, drawn, fallen_l)})
+                            "reference_passive_load": reference_passive_load(env_level, fallen_l)})
 
     # Joint angles of the healthy gait (stride = cadence = 1) up to each agent's first fall (a fallen agent
     # restarts), binned by phase into 51 points; a point no upright sample reached is NaN: outside the band.
@@ -231,7 +232,7 @@ def main(argv=None):
         "healthy_fall_rate": float(fallen_h.mean()), "full_range_fall_rate": float(fallen_f.mean()),
         "healthy_mean_time_to_fall_s": float(fall_time_h.mean()),
         "full_range_mean_time_to_fall_s": float(fall_time_f.mean()),
-        "full_range_reference_passive_load": reference_passive_load(env_full, full, fallen_f),
+        "full_range_reference_passive_load": reference_passive_load(env_full, fallen_f),
         "speed_rel_error": speed_error, "stride_rel_error": strides["stride_rel_error"],
         "cadence_rel_error": strides["cadence_rel_error"], "strides_before_first_fall": strides,
         "normative_band_fraction": fractions,

@@ -18,6 +18,7 @@ from gaitwarp.sim.gait_env import HOLDING_OFFSETS, HOLDING_PHASES, GaitEnv, Gait
 from gaitwarp.sim.muscle_control import network_input_size
 from gaitwarp.sim.passive_load import reference_passive_ratio
 from gaitwarp.sim.reference_motion import ReferenceMotion, mirror_joint_q
+from gaitwarp.sim.simulator import Simulator
 
 
 @pytest.fixture(scope="module")
@@ -350,8 +351,7 @@ def test_holding_ratio_bends_only_a_contracted_ankle_into_poses_it_can_hold(spec
     assert torch.all(bend > 0.0) and torch.all(bend <= max(HOLDING_OFFSETS) + 1e-6)  # plantar flexion everywhere
 
     def ankle_load(bent):
-        ratio = reference_passive_ratio(spec, env.reference, conditions, layout, phases=HOLDING_PHASES,
-                                        offset_at=bent, device="cpu")
+        ratio = reference_passive_ratio(Simulator(env.msm), env.reference, phases=HOLDING_PHASES, offset_at=bent)
         return ratio[:, 1, ankle - 7]
 
     held = ankle_load(env.reference_offset)

@@ -58,7 +58,8 @@ def test_one_legs_plantarflexor_contracture_leaves_its_ankle_unholdable_and_the_
     for name in PLANTARFLEXORS:
         m = spec.muscle_index(f"R_{name}")
         conditions.muscle_length[1, m] = float(layout.lower["muscle_length"][m])
-    ratio = reference_passive_ratio(spec, reference, conditions, layout, phases=4, device="cpu").numpy()
+    sim = Simulator(build_model(spec, 2, device="cpu", conditions=conditions))
+    ratio = reference_passive_ratio(sim, reference, phases=4).numpy()
     assert ratio.shape == (4, 2, 50)
     healthy, contracted = ratio[:, 0], ratio[:, 1]
     assert healthy.max() < 1.0  # the healthy body can hold its own reference cycle
@@ -72,10 +73,9 @@ def test_one_legs_plantarflexor_contracture_leaves_its_ankle_unholdable_and_the_
     assert healthy[:, knee].max() < contracted[:, knee].max() < 1.0
 
 
-def test_phases_must_be_positive(spec, layout):
+def test_phases_must_be_positive(spec):
     with pytest.raises(ValueError, match="phases must be >= 1, got 0"):
-        reference_passive_ratio(spec, ReferenceMotion.from_bvh(spec), Conditions.healthy(layout, 1, "cpu"), layout,
-                                phases=0, device="cpu")
+        reference_passive_ratio(Simulator(build_model(spec, 1, device="cpu")), ReferenceMotion.from_bvh(spec), phases=0)
 
 
 def test_a_dof_without_passive_torque_reads_zero(spec, layout):

@@ -256,6 +256,10 @@ class GaitEnv(VecEnv):
         if self.config.reference_holding_ratio > 0.0:
             # A second state of the same model, to try poses in without touching the agents' own.
             self._holding_sim = Simulator(self.msm, sim_config)
+            self._holding_groups = [[sagittal_coordinates(spec, side)[joint] for side in ("R", "L")]
+                                    for joint in ("ankle", "knee", "hip")]
+            self._holding_candidates = torch.tensor(HOLDING_OFFSETS, device=self.device)
+            self._agent_index = torch.arange(num_envs, device=self.device)
             self._holding_offset = self._holding_offsets()
         self.muscle_tuple_sink = None
         """If set, called after every control step with the muscle network's last input rows [A, N + D - 6]
@@ -373,11 +377,13 @@ class GaitEnv(VecEnv):
         return observation.to(self.device), action.to(self.device)
 
     # --- reward and termination ------------------------------------------------------------------------------
-    def _reference_pose(self):
-        stride, cadence, global_scale, leg_scale = self._gait_scales()
-        q, qd = self.reference.pose(self.phase, stride, cadence, global_scale, leg_scale)
+    def _reference_pose(self, phase: torch.Tensor | None = None):
+        """Each agent's reference pose and velocity at ``phase`` [A] (its own phase if None) on its own skeleton,
+        stride and cadence, bent by :meth:`reference_offset`: [A, coords], [A, dofs]."""
+        phase = self.phase if phase is None else phase
+        q, qd = self.reference.pose(phase, *self._gait_scales())
         if self._holding_offset is not None:
-            q = q + self.reference_offset(self.phase)
+            q = q + self.reference_offset(phase)
         return q, qd
 
     def reference_offset(self, phase: torch.Tensor) -> torch.Tensor:
@@ -390,17 +396,15 @@ class GaitEnv(VecEnv):
         below = position.floor()
         weight = (position - below)[:, None]
         below = below.long() % count
-        agents = torch.arange(self.num_envs, device=self.device)
+        agents = self._agent_index
         return ((1.0 - weight) * self._holding_offset[below, agents]
                 + weight * self._holding_offset[(below + 1) % count, agents])
 
     def _holding_offsets(self) -> torch.Tensor:
         """The ``reference_holding_ratio`` offsets of every agent's current anatomy, [phases, A, coords]."""
-        groups = [[sagittal_coordinates(self.spec, side)[joint] for side in ("R", "L")]
-                  for joint in ("ankle", "knee", "hip")]
-        return holding_offsets(self._holding_sim, self.reference, groups,
-                               threshold=self.config.reference_holding_ratio,
-                               candidates=torch.tensor(HOLDING_OFFSETS, device=self.device), phases=HOLDING_PHASES)
+        return holding_offsets(self._holding_sim, self.reference, self._holding_groups,
+                               threshold=self.config.reference_holding_ratio, candidates=self._holding_candidates,
+                               phases=HOLDING_PHASES)
 
     def _reference_body_q(self, reference_q: torch.Tensor) -> torch.Tensor:
         """Body poses [A, B, 7] of the reference joint coordinates [A, 57] on each agent's own skeleton (a view of
@@ -595,10 +599,8 @@ class GaitEnv(VecEnv):
             self._cycle_spread = q[:, 7:].std(0), qd[:, 6:].std(0)
         q_spread, qd_spread = self._cycle_spread
         phase = torch.rand(A, generator=self.generator, device=self.device)
-        stride, cadence, global_scale, leg = self._gait_scales()
-        q, qd = self.reference.pose(phase, stride, cadence, global_scale, leg)
-        if self._holding_offset is not None:
-            q = q + self.reference_offset(phase)
+        q, qd = self._reference_pose(phase)
+        cadence = self._gait_scales()[1]
 
         def noise(scale):
             return scale * torch.randn((A, scale.shape[-1]), generator=self.generator, device=self.device)

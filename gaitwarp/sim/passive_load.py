@@ -16,11 +16,8 @@ from typing import Callable
 import torch
 import warp as wp
 
-from .builder import build_model
-from .conditions import ConditionLayout, Conditions
 from .reference_motion import ReferenceMotion
 from .simulator import Simulator
-from .spec import MusculoskeletonSpec
 
 
 def passive_to_active_ratio(sim: Simulator) -> torch.Tensor:
@@ -29,7 +26,7 @@ def passive_to_active_ratio(sim: Simulator) -> torch.Tensor:
     activation as :meth:`Simulator.eval_muscles` left them). Above 1 no activation pattern holds the pose
     at that DoF. The free root's six rows are left out: the muscles pull the body on itself there."""
     jta, jtp = sim.torch("jta"), sim.torch("jtp")
-    entry_dof = wp.to_torch(sim.msm.muscles.entry_dof).long()
+    entry_dof = wp.to_torch(sim.msm.muscles.entry_dof)
     # Each DoF's active torque at full activation, split by sign: what its muscles can turn it either way.
     positive = torch.zeros_like(jtp).index_add_(1, entry_dof, jta.clamp(min=0.0))
     negative = torch.zeros_like(jtp).index_add_(1, entry_dof, jta.clamp(max=0.0))
@@ -39,28 +36,34 @@ def passive_to_active_ratio(sim: Simulator) -> torch.Tensor:
     return torch.where(jtp == 0.0, torch.zeros_like(ratio), ratio)[:, 6:]
 
 
-def reference_passive_ratio(spec: MusculoskeletonSpec, reference: ReferenceMotion, conditions: Conditions,
-                            layout: ConditionLayout, *, phases: int = 20,
-                            offset_at: Callable[[torch.Tensor], torch.Tensor] | None = None,
-                            device: str | None = None) -> torch.Tensor:
-    """:func:`passive_to_active_ratio` of each agent's body (``conditions`` [A]) held still in the poses of
-    ``reference`` at ``phases`` evenly spaced phases of the cycle, on its own skeleton, stride and cadence, bent
-    by ``offset_at(phase [A])`` [A, coords] (rad; :meth:`GaitEnv.reference_offset`) if given,
-    [phases, A, D - 6]."""
+def _held_still(sim: Simulator, q: torch.Tensor) -> torch.Tensor:
+    """:func:`passive_to_active_ratio` of ``sim``'s bodies put in poses ``q`` [A, coords] at rest (the muscles at
+    their isometric force-length points), [A, D - 6]; overwrites ``sim``'s state."""
+    sim.reset(joint_q=q)
+    sim.eval_jacobians()
+    return passive_to_active_ratio(sim)
+
+
+def _cycle(sim: Simulator, reference: ReferenceMotion, phases: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """``phases`` evenly spaced phases of the cycle for each of ``sim``'s agents, [phases, A], and the reference
+    poses there on each agent's own skeleton, stride and cadence (its model's conditions), [phases, A, coords]."""
     if phases < 1:
         raise ValueError(f"phases must be >= 1, got {phases}")
-    sim = Simulator(build_model(spec, conditions.agent_count, device=device, conditions=conditions))
-    torch_device = wp.device_to_torch(sim.device)
-    ratios = []
-    for k in range(phases):
-        phase = torch.full((conditions.agent_count,), k / phases, device=torch_device)
-        q, qd = reference.pose_for_conditions(phase, conditions, layout.skeleton_names)
-        if offset_at is not None:
-            q = q + offset_at(phase.to(q.device))
-        sim.reset(joint_q=q, joint_qd=torch.zeros_like(qd))  # still: isometric force-length points
-        sim.eval_jacobians()
-        ratios.append(passive_to_active_ratio(sim).clone())
-    return torch.stack(ratios)
+    msm = sim.msm
+    phase = (torch.arange(phases, device=wp.device_to_torch(sim.device)) / phases)[:, None].expand(-1, msm.agent_count)
+    poses = torch.stack([reference.pose_for_conditions(p, msm.conditions, msm.condition_layout.skeleton_names)[0]
+                         for p in phase])
+    return phase, poses
+
+
+def reference_passive_ratio(sim: Simulator, reference: ReferenceMotion, *, phases: int = 20,
+                            offset_at: Callable[[torch.Tensor], torch.Tensor] | None = None) -> torch.Tensor:
+    """:func:`passive_to_active_ratio` of each of ``sim``'s bodies (its model's conditions) held still in the
+    poses of ``reference`` at ``phases`` evenly spaced phases of the cycle, on its own skeleton, stride and
+    cadence, bent by ``offset_at(phase [A])`` [A, coords] (rad; :meth:`GaitEnv.reference_offset`) if given,
+    [phases, A, D - 6]. Overwrites ``sim``'s state."""
+    phase, poses = _cycle(sim, reference, phases)
+    return torch.stack([_held_still(sim, q if offset_at is None else q + offset_at(p)) for p, q in zip(phase, poses)])
 
 
 def holding_offsets(sim: Simulator, reference: ReferenceMotion, coordinate_groups: list[list[int]], *,
@@ -73,26 +76,20 @@ def holding_offsets(sim: Simulator, reference: ReferenceMotion, coordinate_group
     two-joint muscle couples a joint to the next one up), with the offsets found so far applied, each
     coordinate takes at each phase the candidate offset of the smallest magnitude (``candidates`` [K], rad) at
     which the :func:`passive_to_active_ratio` of its DoF is at most ``threshold`` (of two, the one listed
-    first); where none is, the candidate of the smallest load. Per phase, so that a contracted calf bends the ankle where the cycle dorsiflexes it and
-    leaves the swing's plantar flexion alone. Overwrites ``sim``'s state."""
-    msm = sim.msm
-    A, torch_device = msm.agent_count, wp.device_to_torch(sim.device)
-    candidates = candidates.to(torch_device)
+    first); where none is, the candidate of the smallest load. Per phase, so that a contracted calf bends the
+    ankle where the cycle dorsiflexes it and leaves the swing's plantar flexion alone. Overwrites ``sim``'s
+    state."""
     candidates = candidates[candidates.abs().argsort(stable=True)]  # the first that holds is the smallest
-    poses = torch.stack([reference.pose_for_conditions(torch.full((A,), k / phases, device=torch_device),
-                                                       msm.conditions, msm.condition_layout.skeleton_names)[0]
-                         for k in range(phases)])
+    _, poses = _cycle(sim, reference, phases)
     offset = torch.zeros_like(poses)
     for group in coordinate_groups:
-        dofs = torch.tensor(group, device=torch_device) - 7  # coordinates count the root's 7, DoFs here none
-        load = torch.empty((candidates.shape[0], phases, A, len(group)), device=torch_device)
-        for c, candidate in enumerate(candidates):
+        dofs = [c - 7 for c in group]  # coordinates count the root's 7, the ratio's DoFs none of its 6
+        load = torch.empty((candidates.shape[0], *poses.shape[:2], len(group)), device=poses.device)
+        for c, candidate in enumerate(candidates):  # [K, phases, A, group]
+            bent = poses + offset
+            bent[:, :, group] += candidate
             for k in range(phases):
-                q = poses[k] + offset[k]
-                q[:, group] += candidate
-                sim.reset(joint_q=q)
-                sim.eval_jacobians()
-                load[c, k] = passive_to_active_ratio(sim)[:, dofs]
+                load[c, k] = _held_still(sim, bent[k])[:, dofs]
         holds = load <= threshold
         # The first candidate that holds (argmax of a bool picks the first True); with none, the least loaded.
         pick = torch.where(holds.any(0), holds.int().argmax(0), load.argmin(0))
