@@ -216,10 +216,11 @@ def cmd_simulate(args) -> None:
     write_gait_usd(path, spec, [recorder.recording(fps=30.0, name="agent0")])
     if walk is not None and walk["phases"]:
         from .gait.angles import plot_sagittal
+        from .gait.strides import stride_cycle_angles
 
         phases = np.array(walk["phases"])
         _plot_activations(spec, np.array(walk["activations"]), phases, os.path.join(args.out, "activations.png"))
-        curves = _simulated_curves(spec, walk["reference"], np.array(walk["joint_q"]), phases, "R")
+        curves = stride_cycle_angles(spec, [walk["joint_q"]], walk["frame_rate"], "R")
         plot_sagittal({"simulated agent 0 (right leg)": curves}, os.path.join(args.out, "joint_angles.png"),
                       title="gaitwarp simulate")
     pelvis = sim.torch("body_q")[:, 0, 1]
@@ -230,8 +231,8 @@ def cmd_simulate(args) -> None:
 
 def _walk(spec, layout, policy_path: str, conditions, seconds: float, device, seed: int) -> dict:
     """Rolls out a trained policy until ``seconds`` pass or agent 0 falls (a fall restarts an agent, which a
-    recording should not show); returns the simulator, agent 0's recorder, activations, phases and joint_q,
-    the reference, ``walked_s`` (the time recorded) and ``fell_after_s`` (the time of the fall, one control
+    recording should not show); returns the simulator, agent 0's recorder, activations, phases and joint_q
+    ([frames, 57]) per recorded control step, the control rate ``frame_rate`` [Hz], ``walked_s`` (the time recorded) and ``fell_after_s`` (the time of the fall, one control
     step after the last recorded state; None if agent 0 stayed up)."""
     from tqdm import tqdm
 
@@ -249,7 +250,7 @@ def _walk(spec, layout, policy_path: str, conditions, seconds: float, device, se
                                      ConditionSampler(layout, device=torch_device), device=device, seed=seed)
     recorder = GaitRecorder(env.sim, 0)
     obs = env.reset()
-    out = {"sim": env.sim, "recorder": recorder, "reference": env.reference, "activations": [], "phases": [],
+    out = {"sim": env.sim, "recorder": recorder, "frame_rate": 1.0 / env.control_dt, "activations": [], "phases": [],
            "joint_q": [], "fell_after_s": None}
     recorder.capture()
     steps = int(round(seconds / env.control_dt))
@@ -270,15 +271,9 @@ def _walk(spec, layout, policy_path: str, conditions, seconds: float, device, se
     progress.close()
     if upright_steps < steps:
         out["fell_after_s"] = (upright_steps + 1) * env.control_dt
+    out["joint_q"] = np.array(out["joint_q"]).reshape(len(out["joint_q"]), env.sim.torch("joint_q").shape[1])
     out["walked_s"] = len(out["phases"]) * env.control_dt
     return out
-
-
-def _simulated_curves(spec, reference, joint_q: np.ndarray, phases: np.ndarray, side: str) -> dict:
-    """Sagittal angles [51] of one leg from samples at reference-cycle phases, from that leg's heel strike."""
-    from .gait.angles import phase_binned_angles
-
-    return phase_binned_angles(spec, joint_q, (phases - reference.heel_strike_phase(spec, side)) % 1.0, side)
 
 
 def _plot_activations(spec, activations: np.ndarray, phases: np.ndarray, path: str) -> None:
@@ -321,6 +316,7 @@ def _demo_walk(spec, gait, side: str, device) -> dict:
     conditions' range): agent 0's recording, its sagittal curves and how long it walked."""
     import torch
 
+    from .gait.strides import stride_cycle_angles
     from .sim.conditions import ConditionLayout, Conditions
 
     layout = ConditionLayout.from_spec(spec)
@@ -328,7 +324,7 @@ def _demo_walk(spec, gait, side: str, device) -> dict:
     for i, value in enumerate((gait.stride, gait.cadence)):
         conditions.gait[:, i] = float(np.clip(value, layout.lower["gait"][i], layout.upper["gait"][i]))
     walk = _walk(spec, layout, str(SHIPPED_POLICY), conditions, DEMO_WALK_SECONDS, device, seed=0)
-    curves = _simulated_curves(spec, walk["reference"], np.array(walk["joint_q"]), np.array(walk["phases"]), side)
+    curves = stride_cycle_angles(spec, [walk["joint_q"]], walk["frame_rate"], side)
     return {"recording": walk["recorder"].recording(fps=30.0, name="simulated"), "curves": curves,
             "walked_s": walk["walked_s"], "fell_after_s": walk["fell_after_s"],
             "activations": np.array(walk["activations"]), "phases": np.array(walk["phases"])}

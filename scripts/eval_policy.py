@@ -17,8 +17,9 @@ for ``--seconds`` of simulated time each, and writes ``reports/policy_eval.json`
 to the first fall with agents that never fall counted at ``--seconds``, relative speed error of the agents
 that did not fall, relative stride-length and cycle-duration (cadence) errors of the strides the healthy
 agents completed before their first fall (:mod:`gaitwarp.gait.strides`), per grid cell and overall, fraction
-of the healthy gait cycle inside the normative band of Schwartz et al. 2008 for the sagittal hip, knee and
-ankle angles while upright; torch's CPU thread count, as the falls of marginal agents move with it) and
+of the healthy gait cycle (each stride from one simulated right heel strike to the next) inside the normative
+band of Schwartz et al. 2008 for the sagittal hip, knee and ankle angles while upright (and on the reference's
+phase, ``normative_band_fraction_reference_phase``); torch's CPU thread count, as the falls of marginal agents move with it) and
 ``reports/policy_joint_angles.png``. For the full range and every level it also tells which bodies cannot hold
 the reference cycle still, their contracted muscles' passive torque beyond what all their muscles pull against
 it (``reference_passive_load``, :mod:`gaitwarp.sim.passive_load`), and the fall rates of those and the others.
@@ -43,7 +44,7 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
 
 from gaitwarp.gait.angles import SAGITTAL, band_fraction, phase_binned_angles, plot_sagittal  # noqa: E402
-from gaitwarp.gait.strides import measure_strides  # noqa: E402
+from gaitwarp.gait.strides import measure_strides, stride_cycle_angles  # noqa: E402
 from gaitwarp.learn.checkpoint import load_checkpoint  # noqa: E402
 from gaitwarp.learn.ppo import ActorCritic  # noqa: E402
 from gaitwarp.learn.samplers import ConditionSampler  # noqa: E402
@@ -149,6 +150,13 @@ def stride_errors(env: GaitEnv, reference: ReferenceMotion, joint_q: list[np.nda
             "agents_with_strides": len(measured), "strides": int(sum(len(r) for r in length_ratio)), "grid": cells}
 
 
+def _band_fractions(curves: dict[str, np.ndarray]) -> dict[str, float]:
+    """Each joint's :func:`band_fraction` and their ``mean``."""
+    fractions = {joint: band_fraction(curve, joint) for joint, curve in curves.items()}
+    fractions["mean"] = float(np.mean([fractions[j] for j in SAGITTAL]))
+    return fractions
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--policy", required=True, help="policy.pt written by scripts/train_policy.py")
@@ -211,16 +219,21 @@ def main(argv=None):
                             "reference_passive_load": reference_passive_load(env_level, fallen_l)})
 
     # Joint angles of the healthy gait (stride = cadence = 1) up to each agent's first fall (a fallen agent
-    # restarts), binned by phase into 51 points; a point no upright sample reached is NaN: outside the band.
+    # restarts), each stride from its own right heel strike (gaitwarp.gait.strides.stride_cycle_angles), binned
+    # into 51 points of the gait cycle; a point no upright sample reached is NaN: outside the band.
     centre = ((grid[:, 0] == 1.0) & (grid[:, 1] == 1.0)).cpu().numpy()
-    # Phase 0 of the reference cycle is not a heel strike: the clinical cycle starts at the right heel strike.
-    mask = np.concatenate([centre & up for up in upright])
-    # The cycle the policy tracks (env.reference: the walk's, or its normative version).
-    cycle_phase = (np.concatenate(phases)[mask] - env.reference.heel_strike_phase(spec, "R")) % 1.0
-    curves = phase_binned_angles(spec, np.concatenate(joint_q)[mask], cycle_phase, "R")
+    upright_steps = np.stack(upright, 1).sum(1)  # a prefix of each agent's steps: up until its first fall
+    walks = np.stack(joint_q, 1)  # [A, steps, 57]
+    curves = stride_cycle_angles(spec, [walks[a, :upright_steps[a]] for a in np.flatnonzero(centre)],
+                                 1.0 / env.control_dt, "R")
     report_angles = {joint: curve.tolist() for joint, curve in curves.items()}
-    fractions = {joint: band_fraction(curve, joint) for joint, curve in curves.items()}
-    fractions["mean"] = float(np.mean([fractions[j] for j in SAGITTAL]))
+    fractions = _band_fractions(curves)
+    # The same on the reference's phase from the reference's own heel strike: what Sessions 1-31 reported. While
+    # the body strikes where the reference does (the shipped policy's within 0.02 of a cycle) the two differ by
+    # each stride's own timing only; a body that strikes early or late on the reference is read shifted here.
+    mask = np.concatenate([centre & up for up in upright])
+    cycle_phase_ref = (np.concatenate(phases)[mask] - env.reference.heel_strike_phase(spec, "R")) % 1.0
+    fractions_ref = _band_fractions(phase_binned_angles(spec, np.concatenate(joint_q)[mask], cycle_phase_ref, "R"))
     speed_error = _speed_rel_error(speed_h, target_h, fallen_h)
     report = {
         "date": datetime.date.today().isoformat(),
@@ -236,6 +249,7 @@ def main(argv=None):
         "speed_rel_error": speed_error, "stride_rel_error": strides["stride_rel_error"],
         "cadence_rel_error": strides["cadence_rel_error"], "strides_before_first_fall": strides,
         "normative_band_fraction": fractions,
+        "normative_band_fraction_reference_phase": fractions_ref,
         "healthy_joint_angles_deg": report_angles,
         "mean_activation": activation_h,  # healthy agents, over their steps before the first fall
         "trained_range": {"curriculum_level": env_trained.curriculum_level,
@@ -250,7 +264,7 @@ def main(argv=None):
     with open(path + ".tmp", "w") as f:
         json.dump(report, f, indent=2)
     os.replace(path + ".tmp", path)
-    plot_sagittal({"simulated (healthy, stride = cadence = 1)": {k: np.array(v) for k, v in report_angles.items()}},
+    plot_sagittal({"simulated (healthy, stride = cadence = 1, from its heel strikes)": {k: np.array(v) for k, v in report_angles.items()}},
                   os.path.join(args.out, "policy_joint_angles.png"), title=os.path.basename(args.policy))
     print(json.dumps({k: v for k, v in report.items() if k != "healthy_joint_angles_deg"}, indent=1))
 

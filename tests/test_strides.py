@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 import torch
 
-from gaitwarp.gait.strides import measure_strides
+from gaitwarp.gait.angles import phase_binned_angles
+from gaitwarp.gait.strides import cycle_phase, measure_strides, stride_cycle_angles
 from gaitwarp.sim.reference_motion import ReferenceMotion, body_transforms
 from gaitwarp.sim.rotations import quat_mul, quat_rotate
 
@@ -73,3 +74,41 @@ def test_bad_shapes_name_the_argument(spec, reference):
         measure_strides(pelvis[:, :3], heels, RATE)
     with pytest.raises(ValueError, match=r"heel_position\['left'\]"):
         measure_strides(pelvis, {"left": heels["left"][:-1], "right": heels["right"]}, RATE)
+
+
+def test_cycle_phase_from_the_strikes_is_the_reference_phase_from_its_heel_strike(spec, reference):
+    """Played back, each frame's phase is known by construction: its place since the right heel strike of the
+    reference cycle (Zeni's, on the cycle itself); the strikes measured on the walk must give it back."""
+    cadence = 1.25
+    pelvis, heels = _played_back(spec, reference, 1.0, cadence)
+    right = measure_strides(pelvis, heels, RATE).heel_strike["right"]
+    phase = cycle_phase(right, len(pelvis), RATE)
+    t = np.arange(len(pelvis)) / RATE
+    known = (0.3 + t * cadence / reference.cycle_duration_ref - reference.heel_strike_phase(spec, "R")) % 1.0
+    inside = ~np.isnan(phase)
+    # Frames before the first strike and after the last are in no closed cycle.
+    assert inside.sum() >= (len(right) - 1) * int(RATE * reference.cycle_duration_ref / cadence)
+    assert np.all(np.isnan(phase[t < right[0]])) and np.all(np.isnan(phase[t >= right[-1]]))
+    # The same phase but near 0 / 1 (a frame just before a strike is at 1 - epsilon), within the strike's
+    # 200-sample location on the reference cycle.
+    gap = np.abs(phase[inside] - known[inside])
+    np.testing.assert_array_less(np.minimum(gap, 1.0 - gap), 0.01)
+
+
+def test_stride_cycle_angles_are_the_cycle_binned_at_its_known_phase(spec, reference):
+    """The reference walked for 4 s: its curves from the strikes measured on it against the same frames binned
+    at their phase known by construction (from the cycle's right heel strike). At 120 Hz, so that a cycle's
+    frames reach every 2 % point (at 30 Hz a cycle of 33 frames reaches two in three)."""
+    rate = 120.0
+    t = np.arange(0.0, 4.0, 1.0 / rate)
+    phase = 0.3 + t / reference.cycle_duration_ref
+    q = reference.pose(torch.tensor(phase, dtype=torch.float32))[0].numpy().astype(np.float64)
+    measured = stride_cycle_angles(spec, [q[:160], q[160:]], rate, "R")  # two walks, pooled
+    known = phase_binned_angles(spec, q, (phase - reference.heel_strike_phase(spec, "R")) % 1.0, "R")
+    for joint in ("hip", "knee", "ankle"):
+        covered = np.isfinite(measured[joint])
+        assert covered.all()  # the first 160 frames hold at most one stride, the other 320 two
+        # A sample 0.01 of a cycle off its known phase moves the curve by < 2 deg where it is steepest.
+        np.testing.assert_allclose(measured[joint][covered], known[joint][covered], atol=2.0)
+    with pytest.raises(ValueError, match="at least one walk"):
+        stride_cycle_angles(spec, [], rate, "R")

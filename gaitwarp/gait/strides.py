@@ -14,7 +14,10 @@ import dataclasses
 
 import numpy as np
 
+from ..sim.reference_motion import body_transforms
 from ..sim.rotations import quat_rotate
+from ..sim.spec import MusculoskeletonSpec
+from .angles import phase_binned_angles
 from .representation import SIDES, _peaks
 
 
@@ -61,3 +64,41 @@ def measure_strides(pelvis_q: np.ndarray, heel_position: dict[str, np.ndarray], 
         lengths.append(np.linalg.norm(np.diff(at, axis=0), axis=1))
         durations.append(np.diff(strikes[side]))
     return Strides(heel_strike=strikes, length=np.concatenate(lengths), duration=np.concatenate(durations))
+
+
+def cycle_phase(heel_strike: np.ndarray, frames: int, frame_rate: float) -> np.ndarray:
+    """Each frame's place in its gait cycle, [F] in [0, 1): the time since the foot's last heel strike over
+    the time to its next (``heel_strike`` [s from the first frame], ascending, as :class:`Strides` has them),
+    each cycle normalised on its own as clinical gait curves are; NaN before the first strike and from the
+    last on, where no cycle closes."""
+    strikes = np.asarray(heel_strike, dtype=np.float64)
+    times = np.arange(frames) / frame_rate
+    cycle = np.searchsorted(strikes, times, side="right") - 1  # the last strike at or before each frame
+    inside = (cycle >= 0) & (cycle < len(strikes) - 1)
+    phase = np.full(frames, np.nan)
+    start, end = strikes[cycle[inside]], strikes[cycle[inside] + 1]
+    phase[inside] = (times[inside] - start) / (end - start)
+    return phase
+
+
+def stride_cycle_angles(spec: MusculoskeletonSpec, walks: list[np.ndarray], frame_rate: float, side: str
+                        ) -> dict[str, np.ndarray]:
+    """Sagittal angles [deg] of one leg ("L" or "R") over the gait cycle, [51] each, from ``walks`` (joint
+    coordinates per frame [F, 57] each, at ``frame_rate`` [Hz]): every stride from one heel strike of that leg
+    to its next, normalised on its own (:func:`cycle_phase`), as the normative band's are, pooled over the
+    walks (:func:`gaitwarp.gait.angles.phase_binned_angles`); NaN at points no stride reaches. The heels are
+    located on the model's skeleton as the file gives it (:func:`body_transforms`): where a heel is farthest ahead of the pelvis barely depends on
+    the bone lengths."""
+    if not walks:
+        raise ValueError("stride_cycle_angles needs at least one walk")
+    heel_body = {"left": spec.body_index("TalusL"), "right": spec.body_index("TalusR")}
+    foot = {"L": "left", "R": "right"}[side]
+    samples, phases = [], []
+    for joint_q in walks:
+        _, origin = body_transforms(spec, joint_q)
+        strikes = measure_strides(joint_q[:, :7], {s: origin[:, b] for s, b in heel_body.items()}, frame_rate)
+        phase = cycle_phase(strikes.heel_strike[foot], len(joint_q), frame_rate)
+        inside = ~np.isnan(phase)
+        samples.append(joint_q[inside])
+        phases.append(phase[inside])
+    return phase_binned_angles(spec, np.concatenate(samples), np.concatenate(phases), side)
