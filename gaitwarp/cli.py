@@ -220,7 +220,7 @@ def cmd_simulate(args) -> None:
 
         phases = np.array(walk["phases"])
         _plot_activations(spec, np.array(walk["activations"]), phases, os.path.join(args.out, "activations.png"))
-        curves = stride_cycle_angles(spec, [walk["joint_q"]], walk["frame_rate"], "R")
+        curves = stride_cycle_angles(spec, [(walk["joint_q"], walk["heel_strike"]["right"])], walk["frame_rate"], "R")
         plot_sagittal({"simulated agent 0 (right leg)": curves}, os.path.join(args.out, "joint_angles.png"),
                       title="gaitwarp simulate")
     pelvis = sim.torch("body_q")[:, 0, 1]
@@ -232,15 +232,17 @@ def cmd_simulate(args) -> None:
 def _walk(spec, layout, policy_path: str, conditions, seconds: float, device, seed: int) -> dict:
     """Rolls out a trained policy until ``seconds`` pass or agent 0 falls (a fall restarts an agent, which a
     recording should not show); returns the simulator, agent 0's recorder, activations, phases and joint_q
-    ([frames, 57]) per recorded control step, the control rate ``frame_rate`` [Hz], ``walked_s`` (the time recorded) and ``fell_after_s`` (the time of the fall, one control
-    step after the last recorded state; None if agent 0 stayed up)."""
+    ([frames, 57]) per recorded control step, the control rate ``frame_rate`` [Hz], its ``heel_strike`` times
+    (:attr:`gaitwarp.gait.strides.Strides.heel_strike`), ``walked_s`` (the time recorded) and ``fell_after_s``
+    (the time of the fall, one control step after the last recorded state; None if agent 0 stayed up)."""
     from tqdm import tqdm
 
     import warp as wp
 
     from .export import GaitRecorder
     from .learn.samplers import ConditionSampler
-    from .sim.gait_env import policy_environment, steps_to_first_fall
+    from .gait.strides import measure_strides
+    from .sim.gait_env import FOOT_BODIES, policy_environment, steps_to_first_fall
     from .sim.reference_motion import ReferenceMotion
 
     if not os.path.isfile(policy_path):
@@ -252,6 +254,8 @@ def _walk(spec, layout, policy_path: str, conditions, seconds: float, device, se
     obs = env.reset()
     out = {"sim": env.sim, "recorder": recorder, "frame_rate": 1.0 / env.control_dt, "activations": [], "phases": [],
            "joint_q": [], "fell_after_s": None}
+    heel_body = {side: env.spec.body_index(name) for side, name in zip(("right", "left"), FOOT_BODIES)}
+    heels = {side: [] for side in heel_body}
     recorder.capture()
     steps = int(round(seconds / env.control_dt))
     progress = tqdm(total=steps, desc="simulate (walking)", unit="step")
@@ -264,6 +268,8 @@ def _walk(spec, layout, policy_path: str, conditions, seconds: float, device, se
         # Copies: on the CPU, .cpu().numpy() would alias the simulator's live buffers.
         out["activations"].append(env.sim.torch("activation")[0].cpu().numpy().copy())
         out["joint_q"].append(env.sim.torch("joint_q")[0].cpu().numpy().copy())
+        for side, body in heel_body.items():
+            heels[side].append(env.sim.torch("body_q")[0, body, :3].cpu().numpy().copy())
         out["phases"].append(float(env.phase[0]) % 1.0)
         return False
 
@@ -272,6 +278,8 @@ def _walk(spec, layout, policy_path: str, conditions, seconds: float, device, se
     if upright_steps < steps:
         out["fell_after_s"] = (upright_steps + 1) * env.control_dt
     out["joint_q"] = np.array(out["joint_q"]).reshape(len(out["joint_q"]), env.sim.torch("joint_q").shape[1])
+    out["heel_strike"] = measure_strides(out["joint_q"][:, :7], {s: np.reshape(h, (-1, 3)) for s, h in heels.items()},
+                                         out["frame_rate"]).heel_strike
     out["walked_s"] = len(out["phases"]) * env.control_dt
     return out
 
@@ -324,7 +332,8 @@ def _demo_walk(spec, gait, side: str, device) -> dict:
     for i, value in enumerate((gait.stride, gait.cadence)):
         conditions.gait[:, i] = float(np.clip(value, layout.lower["gait"][i], layout.upper["gait"][i]))
     walk = _walk(spec, layout, str(SHIPPED_POLICY), conditions, DEMO_WALK_SECONDS, device, seed=0)
-    curves = stride_cycle_angles(spec, [walk["joint_q"]], walk["frame_rate"], side)
+    foot = {"L": "left", "R": "right"}[side]
+    curves = stride_cycle_angles(spec, [(walk["joint_q"], walk["heel_strike"][foot])], walk["frame_rate"], side)
     return {"recording": walk["recorder"].recording(fps=30.0, name="simulated"), "curves": curves,
             "walked_s": walk["walked_s"], "fell_after_s": walk["fell_after_s"],
             "activations": np.array(walk["activations"]), "phases": np.array(walk["phases"])}

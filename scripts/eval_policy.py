@@ -44,7 +44,7 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
 
 from gaitwarp.gait.angles import SAGITTAL, band_fraction, phase_binned_angles, plot_sagittal  # noqa: E402
-from gaitwarp.gait.strides import measure_strides, stride_cycle_angles  # noqa: E402
+from gaitwarp.gait.strides import Strides, measure_strides, stride_cycle_angles  # noqa: E402
 from gaitwarp.learn.checkpoint import load_checkpoint  # noqa: E402
 from gaitwarp.learn.ppo import ActorCritic  # noqa: E402
 from gaitwarp.learn.samplers import ConditionSampler  # noqa: E402
@@ -115,23 +115,24 @@ def _speed_rel_error(speed: np.ndarray, target: np.ndarray, fallen: np.ndarray) 
     return float(np.mean(np.abs(speed[ok] - target[ok]) / target[ok])) if ok.any() else None
 
 
-def stride_errors(env: GaitEnv, reference: ReferenceMotion, joint_q: list[np.ndarray], upright: list[np.ndarray],
-                  heels: dict[str, np.ndarray], grid: np.ndarray):
-    """Strides each agent completed before its first fall against its request: the relative errors of stride
+def walk_strides(env: GaitEnv, joint_q: list[np.ndarray], upright: list[np.ndarray],
+                 heels: dict[str, np.ndarray]) -> list[Strides]:
+    """Each agent's strides before its first fall (:func:`measure_strides` on the recorded pelvis and heels)."""
+    pelvis = np.stack(joint_q, 1)[:, :, :7]  # [A, steps, 7]
+    upright_steps = np.stack(upright, 1).sum(1)  # a prefix of each agent's steps: up until its first fall
+    return [measure_strides(pelvis[a, :n], {s: h[a, :n] for s, h in heels.items()}, 1.0 / env.control_dt)
+            for a, n in enumerate(upright_steps)]
+
+
+def stride_errors(env: GaitEnv, reference: ReferenceMotion, strides: list[Strides], grid: np.ndarray):
+    """Each agent's ``strides`` (:func:`walk_strides`) against its request: the relative errors of stride
     length and cycle duration (mean over an agent's strides, then over the agents with one), and per grid
     cell (stride, cadence) the achieved ratios (length / requested, requested duration / duration)."""
     stride, cadence, global_scale, leg = (x.cpu().numpy() for x in env._gait_scales())
     length_wanted = reference.stride_length * stride * global_scale * leg
     duration_wanted = reference.cycle_duration(cadence)
-    pelvis = np.stack(joint_q, 1)[:, :, :7]  # [A, steps, 7]
-    upright_steps = np.stack(upright, 1).sum(1)  # a prefix of each agent's steps: up until its first fall
-    length_ratio, cadence_ratio = [], []
-    for a in range(env.num_envs):
-        frames = int(upright_steps[a])
-        strides = measure_strides(pelvis[a, :frames], {s: h[a, :frames] for s, h in heels.items()},
-                                  1.0 / env.control_dt)
-        length_ratio.append(strides.length / length_wanted[a])
-        cadence_ratio.append(duration_wanted[a] / strides.duration)
+    length_ratio = [s.length / length_wanted[a] for a, s in enumerate(strides)]
+    cadence_ratio = [duration_wanted[a] / s.duration for a, s in enumerate(strides)]
     measured = [a for a in range(env.num_envs) if len(length_ratio[a])]
 
     def mean_error(ratios):
@@ -193,7 +194,8 @@ def main(argv=None):
     env, policy = policy_environment(args.policy, spec, reference, healthy, sampler, device=device.alias,
                                      env_options=options)
     fallen_h, fall_time_h, speed_h, activation_h, phases, joint_q, upright, heels = rollout(env, policy, args.seconds)
-    strides = stride_errors(env, reference, joint_q, upright, heels, grid.cpu().numpy())
+    healthy_strides = walk_strides(env, joint_q, upright, heels)
+    strides = stride_errors(env, reference, healthy_strides, grid.cpu().numpy())
     target_h = env.target_speed().cpu().numpy()
     full = sampler.sample(count, torch.Generator(device=torch_device).manual_seed(7), level=1.0)
     env_full, _ = policy_environment(args.policy, spec, reference, full, sampler, device=device.alias,
@@ -222,10 +224,10 @@ def main(argv=None):
     # restarts), each stride from its own right heel strike (gaitwarp.gait.strides.stride_cycle_angles), binned
     # into 51 points of the gait cycle; a point no upright sample reached is NaN: outside the band.
     centre = ((grid[:, 0] == 1.0) & (grid[:, 1] == 1.0)).cpu().numpy()
-    upright_steps = np.stack(upright, 1).sum(1)  # a prefix of each agent's steps: up until its first fall
+    upright_steps = np.stack(upright, 1).sum(1)
     walks = np.stack(joint_q, 1)  # [A, steps, 57]
-    curves = stride_cycle_angles(spec, [walks[a, :upright_steps[a]] for a in np.flatnonzero(centre)],
-                                 1.0 / env.control_dt, "R")
+    curves = stride_cycle_angles(spec, [(walks[a, :upright_steps[a]], healthy_strides[a].heel_strike["right"])
+                                        for a in np.flatnonzero(centre)], 1.0 / env.control_dt, "R")
     report_angles = {joint: curve.tolist() for joint, curve in curves.items()}
     fractions = _band_fractions(curves)
     # The same on the reference's phase from the reference's own heel strike: what Sessions 1-31 reported. While
@@ -264,7 +266,8 @@ def main(argv=None):
     with open(path + ".tmp", "w") as f:
         json.dump(report, f, indent=2)
     os.replace(path + ".tmp", path)
-    plot_sagittal({"simulated (healthy, stride = cadence = 1, from its heel strikes)": {k: np.array(v) for k, v in report_angles.items()}},
+    label = "simulated (healthy, stride = cadence = 1, from its heel strikes)"
+    plot_sagittal({label: {k: np.array(v) for k, v in report_angles.items()}},
                   os.path.join(args.out, "policy_joint_angles.png"), title=os.path.basename(args.policy))
     print(json.dumps({k: v for k, v in report.items() if k != "healthy_joint_angles_deg"}, indent=1))
 

@@ -103,7 +103,11 @@ def test_stride_cycle_angles_are_the_cycle_binned_at_its_known_phase(spec, refer
     t = np.arange(0.0, 4.0, 1.0 / rate)
     phase = 0.3 + t / reference.cycle_duration_ref
     q = reference.pose(torch.tensor(phase, dtype=torch.float32))[0].numpy().astype(np.float64)
-    measured = stride_cycle_angles(spec, [q[:160], q[160:]], rate, "R")  # two walks, pooled
+    origin = body_transforms(spec, q)[1]
+    heels = {side: origin[:, spec.body_index("Talus" + s)] for side, s in (("left", "L"), ("right", "R"))}
+    walks = [(q[k], measure_strides(q[k, :7], {s: h[k] for s, h in heels.items()}, rate).heel_strike["right"])
+             for k in (slice(0, 160), slice(160, None))]
+    measured = stride_cycle_angles(spec, walks, rate, "R")  # two walks, pooled
     known = phase_binned_angles(spec, q, (phase - reference.heel_strike_phase(spec, "R")) % 1.0, "R")
     for joint in ("hip", "knee", "ankle"):
         covered = np.isfinite(measured[joint])

@@ -14,7 +14,6 @@ import dataclasses
 
 import numpy as np
 
-from ..sim.reference_motion import body_transforms
 from ..sim.rotations import quat_rotate
 from ..sim.spec import MusculoskeletonSpec
 from .angles import phase_binned_angles
@@ -81,23 +80,18 @@ def cycle_phase(heel_strike: np.ndarray, frames: int, frame_rate: float) -> np.n
     return phase
 
 
-def stride_cycle_angles(spec: MusculoskeletonSpec, walks: list[np.ndarray], frame_rate: float, side: str
-                        ) -> dict[str, np.ndarray]:
-    """Sagittal angles [deg] of one leg ("L" or "R") over the gait cycle, [51] each, from ``walks`` (joint
-    coordinates per frame [F, 57] each, at ``frame_rate`` [Hz]): every stride from one heel strike of that leg
-    to its next, normalised on its own (:func:`cycle_phase`), as the normative band's are, pooled over the
-    walks (:func:`gaitwarp.gait.angles.phase_binned_angles`); NaN at points no stride reaches. The heels are
-    located on the model's skeleton as the file gives it (:func:`body_transforms`): where a heel is farthest ahead of the pelvis barely depends on
-    the bone lengths."""
+def stride_cycle_angles(spec: MusculoskeletonSpec, walks: list[tuple[np.ndarray, np.ndarray]], frame_rate: float,
+                        side: str) -> dict[str, np.ndarray]:
+    """Sagittal angles [deg] of one leg ("L" or "R") over the gait cycle, [51] each, from ``walks``: pairs of
+    joint coordinates per frame [F, 57] at ``frame_rate`` [Hz] and that leg's heel strikes in them [s from the
+    first frame] (:attr:`Strides.heel_strike`). Every stride from one strike to the next is normalised on its
+    own (:func:`cycle_phase`), as the normative band's are, pooled over the walks
+    (:func:`gaitwarp.gait.angles.phase_binned_angles`); NaN at points no stride reaches."""
     if not walks:
         raise ValueError("stride_cycle_angles needs at least one walk")
-    heel_body = {"left": spec.body_index("TalusL"), "right": spec.body_index("TalusR")}
-    foot = {"L": "left", "R": "right"}[side]
     samples, phases = [], []
-    for joint_q in walks:
-        _, origin = body_transforms(spec, joint_q)
-        strikes = measure_strides(joint_q[:, :7], {s: origin[:, b] for s, b in heel_body.items()}, frame_rate)
-        phase = cycle_phase(strikes.heel_strike[foot], len(joint_q), frame_rate)
+    for joint_q, heel_strike in walks:
+        phase = cycle_phase(heel_strike, len(joint_q), frame_rate)
         inside = ~np.isnan(phase)
         samples.append(joint_q[inside])
         phases.append(phase[inside])
