@@ -85,19 +85,9 @@ def right_ankle_parts(env, actions: torch.Tensor) -> torch.Tensor:
     return SAGITTAL["ankle"][1] * torch.rad2deg(parts)
 
 
-def joint_dof_names(spec) -> list[str]:
-    """A name per DoF of joint_qd after the free root's six: the child body's, with the axis (x, y, z) of a ball
-    joint's, [D - 6]."""
-    names = []
-    for b in range(1, spec.body_count):
-        count = int(spec.joint_dof_count[b])
-        names += [spec.body_name[b]] if count == 1 else [f"{spec.body_name[b]}.{'xyz'[k]}" for k in range(count)]
-    return names
-
-
 def passive_torque_summary(torque: torch.Tensor, names: list[str]) -> dict:
     """Passive muscle torque J^T P [N m] of agents [A, D] in a pose: the mean over agents of its largest
-    magnitude over the joints' DoFs (``names``, :func:`joint_dof_names`), and the three DoFs of the largest mean
+    magnitude over the joints' DoFs (``names``, ``ModelSpec.joint_dof_names``), and the three DoFs of the largest mean
     magnitude. The free root's six rows are left out: the muscles pull the body on itself, and the root is no
     joint a muscle turns."""
     magnitude = torque[:, 6:].abs()
@@ -198,7 +188,7 @@ def main(argv=None):
     reference = ReferenceMotion.from_bvh(spec)
     layout = ConditionLayout.from_spec(spec)
     torch_device = wp.device_to_torch(wp.get_device(args.device))
-    names = joint_dof_names(spec)
+    names = spec.joint_dof_names
     report = {"policy": os.path.relpath(os.path.abspath(args.policy), REPO), "agents": args.agents,
               "env_options": options}
     sampler = ConditionSampler(layout, device=torch_device)

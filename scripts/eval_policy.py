@@ -22,7 +22,10 @@ band of Schwartz et al. 2008 for the sagittal hip, knee and ankle angles while u
 phase, ``normative_band_fraction_reference_phase``); torch's CPU thread count, as the falls of marginal agents move with it) and
 ``reports/policy_joint_angles.png``. For the full range and every level it also tells which bodies cannot hold
 the reference cycle still, their contracted muscles' passive torque beyond what all their muscles pull against
-it (``reference_passive_load``, :mod:`gaitwarp.sim.passive_load`), and the fall rates of those and the others.
+it (``reference_passive_load``, :mod:`gaitwarp.sim.passive_load`), and which cannot give, even at full activation,
+the joint torques the healthy walk's muscles gave (stride = cadence = 1; scaled by each body's weight and bone
+length), held still in that cycle's poses (``reference_muscle_demand``: weakness as well as contracture), with
+the fall rates of those and the others.
 ``--env KEY=VALUE`` runs the policy with that :class:`GaitEnvConfig`
 option in place of its own (every rollout; the report's ``env_options``), e.g. the shipped weights with
 ``--env stance_ankle_feedback=0``: what a training run with that option would start from.
@@ -51,12 +54,14 @@ from gaitwarp.learn.samplers import ConditionSampler  # noqa: E402
 from gaitwarp.sim.conditions import ConditionLayout, Conditions  # noqa: E402
 from gaitwarp.sim.gait_env import (FOOT_BODIES, GaitEnv, env_options_from, policy_environment,  # noqa: E402
                                    steps_to_first_fall, trained_conditions)
-from gaitwarp.sim.passive_load import reference_passive_ratio  # noqa: E402
+from gaitwarp.sim.passive_load import reference_demand_ratio, reference_passive_ratio  # noqa: E402
 from gaitwarp.sim.reference_motion import ReferenceMotion  # noqa: E402
 from gaitwarp.sim.simulator import Simulator  # noqa: E402
 from gaitwarp.sim.usd_asset import load_usd_asset  # noqa: E402
 
 GRID = (0.75, 1.0, 1.25)
+DEMAND_PHASES = 20
+"""Phases of the cycle at which the healthy walk's muscle torque is measured and other bodies' reach read."""
 
 
 def reference_passive_load(env: GaitEnv, fallen: np.ndarray) -> dict:
@@ -75,16 +80,64 @@ def reference_passive_load(env: GaitEnv, fallen: np.ndarray) -> dict:
             "fall_rate_unholdable": float(fallen[unholdable].mean()) if unholdable.any() else None}
 
 
+def healthy_muscle_demand(phases: list[np.ndarray], upright: list[np.ndarray], muscle_torque: list[np.ndarray],
+                          agents: np.ndarray) -> np.ndarray | None:
+    """The joint torque [N m] the muscles gave the healthy walk, [DEMAND_PHASES, D - 6]: the mean over the
+    ``agents`` [A] bool mask's upright control steps of each step's generalized muscle forces (``muscle_torque``
+    [A, D - 6] per step, :func:`rollout`), binned to the nearest of ``DEMAND_PHASES`` evenly spaced phases of
+    the reference (``phases`` [A] per step). None when some phase has no upright sample."""
+    mask = np.concatenate([agents & up for up in upright])
+    phase = np.concatenate(phases)[mask]
+    torque = np.concatenate(muscle_torque)[mask]
+    bins = np.rint(phase * DEMAND_PHASES).astype(int) % DEMAND_PHASES
+    counts = np.bincount(bins, minlength=DEMAND_PHASES)
+    if (counts == 0).any():
+        return None
+    sums = np.zeros((DEMAND_PHASES, torque.shape[1]))
+    np.add.at(sums, bins, torque)
+    return sums / counts[:, None]
+
+
+def reference_muscle_demand(env: GaitEnv, demand: np.ndarray | None, fallen: np.ndarray) -> dict:
+    """Which of the env's bodies [A] cannot give, even at full activation, the joint torques the healthy walk's
+    muscles gave (``demand``, :func:`healthy_muscle_demand`) somewhere on the
+    cycle the policy tracks (``env.reference`` bent by ``env.reference_offset``, held still at each phase;
+    :func:`gaitwarp.sim.passive_load.reference_demand_ratio`), the demand scaled to each body by its mass times
+    its global bone-length scale (weight times lever arm); and how often those and the others fell (``fallen``
+    [A]; None for an empty group). Weakness breaks this bound where the passive holding bound does not look."""
+    if demand is None:
+        return {"too_weak_share": None, "median_worst_demand_to_reach": None, "fall_rate_strong_enough": None,
+                "fall_rate_too_weak": None, "worst_dofs": None}
+    msm = env.msm
+    mass = wp.to_torch(msm.model.body_mass).view(msm.agent_count, msm.body_count).sum(1)
+    length = msm.conditions.skeleton[:, msm.condition_layout.skeleton_names.index("global")].to(mass.device)
+    ratio = reference_demand_ratio(Simulator(msm), env.reference, torch.as_tensor(demand, dtype=torch.float32,
+                                                                                     device=mass.device),
+                                   scale=mass / env.spec.total_mass * length, offset_at=env.reference_offset)
+    worst_per_dof = ratio.amax(dim=0)  # [A, D - 6]
+    worst = worst_per_dof.amax(dim=1).cpu().numpy()
+    too_weak = worst > 1.0
+    # Where the bodies fall short most often: the DoFs beyond reach in most bodies.
+    short = (worst_per_dof > 1.0).float().mean(0).cpu().numpy()
+    names = env.spec.joint_dof_names
+    return {"too_weak_share": float(too_weak.mean()),
+            "median_worst_demand_to_reach": float(np.median(worst)),
+            "fall_rate_strong_enough": float(fallen[~too_weak].mean()) if (~too_weak).any() else None,
+            "fall_rate_too_weak": float(fallen[too_weak].mean()) if too_weak.any() else None,
+            "worst_dofs": {names[d]: float(short[d]) for d in np.argsort(-short)[:3] if short[d] > 0}}
+
+
 def rollout(env: GaitEnv, policy: ActorCritic, seconds: float):
     """Runs every agent for ``seconds``; returns fallen [A], time to the first fall [s] (``seconds`` if none)
     [A], forward speed [A] until then, the mean muscle activation over the agents' upright steps, and per
     control step the phases [A], joint_q [A, 57] (its first 7, the root's, are the pelvis pose), which agents
-    have not fallen yet [A] and the heel positions ``left`` / ``right`` [A, 3]."""
+    have not fallen yet [A], the heel positions ``left`` / ``right`` [A, 3] and the muscles' generalized forces
+    of the step's last substep [A, D - 6] (N m)."""
     steps = int(round(seconds / env.control_dt))
     obs = env.reset()
     start = env.sim.torch("body_q")[:, 0, 2].clone()
     forward = start.clone()
-    phases, joint_q, upright, heels = [], [], [], {"left": [], "right": []}
+    phases, joint_q, upright, muscle_torque, heels = [], [], [], [], {"left": [], "right": []}
     heel_body = {side: env.spec.body_index(name) for side, name in zip(("right", "left"), FOOT_BODIES)}
     activation_sum = torch.zeros((), device=env.device)
     upright_steps = torch.zeros((), device=env.device)
@@ -95,6 +148,7 @@ def rollout(env: GaitEnv, policy: ActorCritic, seconds: float):
         # Copies: on the CPU, .cpu().numpy() would alias the live mask and the simulator's buffer.
         upright.append(up.cpu().numpy().copy())
         joint_q.append(env.sim.torch("joint_q").cpu().numpy().copy())
+        muscle_torque.append(env.sim.torch("joint_f")[:, 6:].cpu().numpy().copy())
         for side, body in heel_body.items():
             heels[side].append(env.sim.torch("body_q")[:, body, :3].cpu().numpy().copy())
         activation_sum.add_((env.sim.torch("activation").mean(1) * up).sum())
@@ -106,7 +160,7 @@ def rollout(env: GaitEnv, policy: ActorCritic, seconds: float):
     time_to_fall = np.where(fallen, (count.cpu().numpy() + 1) * env.control_dt, seconds)
     mean_activation = float(activation_sum / upright_steps.clamp(min=1))
     return (fallen, time_to_fall, ((forward - start) / seconds).cpu().numpy(), mean_activation, phases, joint_q,
-            upright, {side: np.stack(v, 1) for side, v in heels.items()})
+            upright, {side: np.stack(v, 1) for side, v in heels.items()}, muscle_torque)
 
 
 def _speed_rel_error(speed: np.ndarray, target: np.ndarray, fallen: np.ndarray) -> float | None:
@@ -193,7 +247,12 @@ def main(argv=None):
 
     env, policy = policy_environment(args.policy, spec, reference, healthy, sampler, device=device.alias,
                                      env_options=options)
-    fallen_h, fall_time_h, speed_h, activation_h, phases, joint_q, upright, heels = rollout(env, policy, args.seconds)
+    fallen_h, fall_time_h, speed_h, activation_h, phases, joint_q, upright, heels, muscle_torque = rollout(
+        env, policy, args.seconds)
+    # What the muscles gave the healthy body walking at stride = cadence = 1: what the other bodies' muscles
+    # must reach to walk the same way.
+    centre = ((grid[:, 0] == 1.0) & (grid[:, 1] == 1.0)).cpu().numpy()
+    demand = healthy_muscle_demand(phases, upright, muscle_torque, centre)
     healthy_strides = walk_strides(env, joint_q, upright, heels)
     strides = stride_errors(env, reference, healthy_strides, grid.cpu().numpy())
     target_h = env.target_speed().cpu().numpy()
@@ -218,12 +277,12 @@ def main(argv=None):
         fallen_l, fall_time_l = rollout(env_level, policy, args.seconds)[:2]
         level_sweep.append({"curriculum_level": level, "fall_rate": float(fallen_l.mean()),
                             "mean_time_to_fall_s": float(fall_time_l.mean()),
-                            "reference_passive_load": reference_passive_load(env_level, fallen_l)})
+                            "reference_passive_load": reference_passive_load(env_level, fallen_l),
+                            "reference_muscle_demand": reference_muscle_demand(env_level, demand, fallen_l)})
 
     # Joint angles of the healthy gait (stride = cadence = 1) up to each agent's first fall (a fallen agent
     # restarts), each stride from its own right heel strike (gaitwarp.gait.strides.stride_cycle_angles), binned
     # into 51 points of the gait cycle; a point no upright sample reached is NaN: outside the band.
-    centre = ((grid[:, 0] == 1.0) & (grid[:, 1] == 1.0)).cpu().numpy()
     upright_steps = np.stack(upright, 1).sum(1)
     walks = np.stack(joint_q, 1)  # [A, steps, 57]
     curves = stride_cycle_angles(spec, [(walks[a, :upright_steps[a]], healthy_strides[a].heel_strike["right"])
@@ -248,6 +307,9 @@ def main(argv=None):
         "healthy_mean_time_to_fall_s": float(fall_time_h.mean()),
         "full_range_mean_time_to_fall_s": float(fall_time_f.mean()),
         "full_range_reference_passive_load": reference_passive_load(env_full, fallen_f),
+        "full_range_reference_muscle_demand": reference_muscle_demand(env_full, demand, fallen_f),
+        # The yardstick: the bound on the healthy bodies whose walk gave the demand (all 9 strides and cadences).
+        "healthy_reference_muscle_demand": reference_muscle_demand(env, demand, fallen_h),
         "speed_rel_error": speed_error, "stride_rel_error": strides["stride_rel_error"],
         "cadence_rel_error": strides["cadence_rel_error"], "strides_before_first_fall": strides,
         "normative_band_fraction": fractions,

@@ -7,7 +7,8 @@ import torch
 from gaitwarp.gait.angles import normative_reference, sagittal_coordinates
 from gaitwarp.sim.builder import build_model
 from gaitwarp.sim.conditions import ConditionLayout, Conditions
-from gaitwarp.sim.passive_load import passive_to_active_ratio, reference_passive_ratio
+from gaitwarp.sim.passive_load import (demand_to_reach_ratio, passive_to_active_ratio, reference_demand_ratio,
+                                       reference_passive_ratio, torque_reach)
 from gaitwarp.sim.reference_motion import ReferenceMotion
 from gaitwarp.sim.simulator import Simulator
 
@@ -85,3 +86,71 @@ def test_a_dof_without_passive_torque_reads_zero(spec, layout):
     ratio = passive_to_active_ratio(sim)
     assert torch.isfinite(ratio).all()
     assert torch.all(ratio[jtp == 0] == 0)
+
+
+def test_reach_is_the_passive_torque_plus_each_sides_muscles_summed_one_by_one(spec, layout):
+    # A contracted and weakened body in a stepping pose: the least and most torque at each DoF recomputed muscle
+    # by muscle, tau_p + the sum of r_m * F_a,m over the muscles turning it the one way or the other.
+    conditions = Conditions.healthy(layout, 2, "cpu")
+    conditions.muscle_length[1] = torch.as_tensor(layout.lower["muscle_length"], dtype=torch.float32)
+    conditions.muscle_force[1] = torch.as_tensor(layout.lower["muscle_force"], dtype=torch.float32)
+    sim = Simulator(build_model(spec, 2, device="cpu", conditions=conditions))
+    q, _ = ReferenceMotion.from_bvh(spec).pose(torch.tensor([0.3, 0.8]))
+    sim.reset(joint_q=q)
+    sim.eval_jacobians()
+    lowest, highest = (t.numpy() for t in torque_reach(sim))
+    arm = sim.torch("moment_arm").numpy()
+    active, passive = sim.torch("active_tension").numpy(), sim.torch("passive_tension").numpy()
+    entry_dof, entry_muscle = sim.msm.muscles.entry_dof.numpy(), sim.msm.muscles.entry_muscle.numpy()
+    D = sim.msm.dof_count
+    expected = np.zeros((2, 2, D - 6))
+    for a in range(2):
+        for d in range(6, D):
+            entries = np.flatnonzero(entry_dof == d)
+            r, m = arm[a, entries], entry_muscle[entries]
+            tau_p, torques = float(np.sum(r * passive[a, m])), r * active[a, m]
+            expected[:, a, d - 6] = tau_p + np.sum(torques[torques < 0]), tau_p + np.sum(torques[torques > 0])
+    scale = np.abs(expected).max()
+    np.testing.assert_allclose(lowest, expected[0], rtol=2e-4, atol=1e-5 * scale)
+    np.testing.assert_allclose(highest, expected[1], rtol=2e-4, atol=1e-5 * scale)
+    assert np.all(lowest <= highest)
+    assert np.abs(highest[1]).sum() < np.abs(highest[0]).sum()  # 5 % of the force at most: less reach
+
+
+def test_demand_to_reach_ratio_on_each_side():
+    demand = torch.tensor([10.0, -10.0, 10.0, -10.0, 0.0])
+    lowest = torch.tensor([-30.0, -5.0, 4.0, 2.0, 0.0])
+    highest = torch.tensor([20.0, 40.0, 8.0, 9.0, 0.0])
+    # 10 of 20 up; 10 of 5 down; 10 of 8 up; down where even full activation leaves +2: out of reach; no demand.
+    np.testing.assert_allclose(demand_to_reach_ratio(demand, lowest, highest).numpy(), [0.5, 2.0, 1.25, np.inf, 0.0])
+
+
+def test_weak_calf_cannot_give_push_off_torque_and_the_other_leg_can(spec, layout):
+    # The right calf muscles at 5 % of their force: an ankle push-off torque of 1.5 N m/kg (the healthy adult's
+    # peak plantarflexor moment, Winter 1991) lies within the healthy ankles' reach over the normative cycle and
+    # beyond the weak right one's, the left leg unchanged. Plantar flexion is the soleus's side of the DoF.
+    reference = normative_reference(spec, ReferenceMotion.from_bvh(spec))
+    conditions = Conditions.healthy(layout, 2, "cpu")
+    for name in PLANTARFLEXORS:
+        m = spec.muscle_index(f"R_{name}")
+        conditions.muscle_force[1, m] = float(layout.lower["muscle_force"][m])
+    sim = Simulator(build_model(spec, 2, device="cpu", conditions=conditions))
+    right, left = sagittal_coordinates(spec, "R")["ankle"] - 7, sagittal_coordinates(spec, "L")["ankle"] - 7
+    sim.reset(joint_q=reference.pose(torch.zeros(2))[0])
+    sim.eval_jacobians()
+    soleus = (sim.msm.muscles.entry_dof.numpy() == right + 6) & (
+        sim.msm.muscles.entry_muscle.numpy() == spec.muscle_index("R_Soleus"))
+    plantar = np.sign(sim.torch("moment_arm").numpy()[0, soleus][0])
+    demand = torch.zeros((4, sim.msm.dof_count - 6))
+    demand[:, [right, left]] = float(plantar * 1.5 * spec.total_mass)
+    ratio = reference_demand_ratio(sim, reference, demand).numpy()
+    assert ratio.shape == (4, 2, 50)
+    healthy, weak = ratio[:, 0], ratio[:, 1]
+    assert healthy[:, [right, left]].max() < 1.0
+    assert np.all(weak[:, right] > 1.0)
+    np.testing.assert_allclose(weak[:, left], healthy[:, left], rtol=1e-5)
+    assert np.all(ratio[:, :, [d for d in range(50) if d not in (right, left)]] == 0.0)  # no demand elsewhere
+    # Per body, in proportion: twice the demand reads twice the ratio.
+    doubled = reference_demand_ratio(sim, reference, demand, scale=torch.tensor([2.0, 1.0])).numpy()
+    np.testing.assert_allclose(doubled[:, 0], 2.0 * healthy, rtol=1e-5)
+    np.testing.assert_allclose(doubled[:, 1], weak, rtol=1e-5)

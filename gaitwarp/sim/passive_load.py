@@ -7,6 +7,10 @@ at its isometric force-length point in that pose: no fibre velocity). Where the 
 no activation pattern holds the pose, before gravity, ground contact or the dynamics of the gait ask for more:
 a necessary condition on the pose, per DoF, each DoF taken alone (a muscle that helps at one DoF may hinder at
 another, so the bound is optimistic).
+
+What the gait asks for on top is torque: weakness scales a muscle's force down, and a body whose muscles
+cannot give, even at full activation, the joint torques a healthy body's muscles gave walking the cycle
+(:func:`reference_demand_ratio`) cannot walk it that way either, whatever its passive load.
 """
 
 from __future__ import annotations
@@ -20,27 +24,59 @@ from .reference_motion import ReferenceMotion
 from .simulator import Simulator
 
 
+def _split_active(sim: Simulator) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """J^T P and each DoF's active torque at full activation split by sign (what its muscles can turn it either
+    way), [A, D] each, in ``sim``'s current state."""
+    jta, jtp = sim.torch("jta"), sim.torch("jtp")
+    entry_dof = wp.to_torch(sim.msm.muscles.entry_dof)
+    positive = torch.zeros_like(jtp).index_add_(1, entry_dof, jta.clamp(min=0.0))
+    negative = torch.zeros_like(jtp).index_add_(1, entry_dof, jta.clamp(max=0.0))
+    return jtp, positive, negative
+
+
 def passive_to_active_ratio(sim: Simulator) -> torch.Tensor:
     """|J^T P| over the active torque at full activation that opposes it, per agent and joint DoF, [A, D - 6],
     for ``sim``'s current state (after :meth:`Simulator.eval_jacobians`; its muscles' tensions per unit
     activation as :meth:`Simulator.eval_muscles` left them). Above 1 no activation pattern holds the pose
     at that DoF. The free root's six rows are left out: the muscles pull the body on itself there."""
-    jta, jtp = sim.torch("jta"), sim.torch("jtp")
-    entry_dof = wp.to_torch(sim.msm.muscles.entry_dof)
-    # Each DoF's active torque at full activation, split by sign: what its muscles can turn it either way.
-    positive = torch.zeros_like(jtp).index_add_(1, entry_dof, jta.clamp(min=0.0))
-    negative = torch.zeros_like(jtp).index_add_(1, entry_dof, jta.clamp(max=0.0))
+    jtp, positive, negative = _split_active(sim)
     opposing = torch.where(jtp > 0.0, -negative, positive)
     ratio = jtp.abs() / opposing.clamp(min=torch.finfo(jtp.dtype).tiny)
     # A DoF no muscle crosses carries no passive torque either: 0, not 0 / 0.
     return torch.where(jtp == 0.0, torch.zeros_like(ratio), ratio)[:, 6:]
 
 
-def _held_still(sim: Simulator, q: torch.Tensor) -> torch.Tensor:
-    """:func:`passive_to_active_ratio` of ``sim``'s bodies put in poses ``q`` [A, coords] at rest (the muscles at
-    their isometric force-length points), [A, D - 6]; overwrites ``sim``'s state."""
+def torque_reach(sim: Simulator) -> tuple[torch.Tensor, torch.Tensor]:
+    """The least and the most joint torque [N m] the muscles give at each DoF in ``sim``'s current state, [A, D - 6]
+    each (after :meth:`Simulator.eval_jacobians`): J^T P plus the active torque at full activation of all the
+    muscles that turn the DoF the one way, or the other (activations in [0, 1], each muscle at its isometric
+    force-length point, each DoF taken alone: optimistic, as :func:`passive_to_active_ratio`)."""
+    jtp, positive, negative = _split_active(sim)
+    return (jtp + negative)[:, 6:], (jtp + positive)[:, 6:]
+
+
+def demand_to_reach_ratio(demand: torch.Tensor, lowest: torch.Tensor, highest: torch.Tensor) -> torch.Tensor:
+    """A joint torque ``demand`` [N m] over the muscles' reach on its side (``highest`` where it is positive,
+    ``lowest`` where negative; :func:`torque_reach`), any shape they broadcast to. Above 1 the muscles cannot
+    give it; infinite where even full activation leaves the torque on the other side (the passive torque beyond
+    what they pull against it); 0 where the demand is 0 (a DoF no muscle crosses)."""
+    reach = torch.where(demand > 0.0, highest, lowest)
+    ratio = torch.where(demand * reach > 0.0, demand / torch.where(reach == 0.0, torch.ones_like(reach), reach),
+                        torch.full_like(demand, torch.inf))
+    return torch.where(demand == 0.0, torch.zeros_like(ratio), ratio)
+
+
+def _hold(sim: Simulator, q: torch.Tensor) -> None:
+    """Puts ``sim``'s bodies in poses ``q`` [A, coords] at rest (the muscles at their isometric force-length
+    points), with their Jacobians current; overwrites ``sim``'s state."""
     sim.reset(joint_q=q)
     sim.eval_jacobians()
+
+
+def _held_still(sim: Simulator, q: torch.Tensor) -> torch.Tensor:
+    """:func:`passive_to_active_ratio` of ``sim``'s bodies held still in poses ``q`` [A, coords], [A, D - 6];
+    overwrites ``sim``'s state."""
+    _hold(sim, q)
     return passive_to_active_ratio(sim)
 
 
@@ -64,6 +100,25 @@ def reference_passive_ratio(sim: Simulator, reference: ReferenceMotion, *, phase
     [phases, A, D - 6]. Overwrites ``sim``'s state."""
     phase, poses = _cycle(sim, reference, phases)
     return torch.stack([_held_still(sim, q if offset_at is None else q + offset_at(p)) for p, q in zip(phase, poses)])
+
+
+def reference_demand_ratio(sim: Simulator, reference: ReferenceMotion, demand: torch.Tensor, *,
+                           scale: torch.Tensor | None = None,
+                           offset_at: Callable[[torch.Tensor], torch.Tensor] | None = None) -> torch.Tensor:
+    """:func:`demand_to_reach_ratio` of joint torques ``demand`` [phases, D - 6] (N m, at evenly spaced phases of
+    the cycle, e.g. what the muscles gave a healthy body walking it), times ``scale`` [A] per body if given, for
+    each of ``sim``'s bodies held still in the poses of ``reference`` at those phases (on its own skeleton,
+    stride and cadence, bent by ``offset_at(phase [A])`` [A, coords] if given), [phases, A, D - 6]. Above 1 the
+    body's muscles cannot give that torque there even at full activation: a necessary condition for walking the
+    cycle as that gait did (isometric, each DoF alone), which weakness, not only contracture, breaks.
+    Overwrites ``sim``'s state."""
+    phase, poses = _cycle(sim, reference, demand.shape[0])
+    ratios = []
+    for p, q, torque in zip(phase, poses, demand):
+        _hold(sim, q if offset_at is None else q + offset_at(p))
+        wanted = torque[None, :] if scale is None else scale[:, None] * torque[None, :]
+        ratios.append(demand_to_reach_ratio(wanted, *torque_reach(sim)))
+    return torch.stack(ratios)
 
 
 def holding_offsets(sim: Simulator, reference: ReferenceMotion, coordinate_groups: list[list[int]], *,

@@ -84,8 +84,9 @@ class Simulator:
         """Zero-copy torch view of a state/control array by name.
 
         Names: ``joint_q`` [A, coords], ``joint_qd`` [A, dofs], ``body_q`` [A, bodies, 7], ``body_qd``
-        [A, bodies, 6], any :class:`MuscleState` field, ``muscle_excitation`` [A, M], ``joint_target_q``
-        [A, dofs] (PD-actuated models), ``diverged`` [A]. The views stay valid across steps (the
+        [A, bodies, 6], any :class:`MuscleState` field, ``muscle_excitation`` [A, M], ``joint_f`` [A, dofs]
+        (the generalized muscle forces of the last step [N m], 0 on the root), ``joint_target_q`` [A, dofs]
+        (PD-actuated models), ``diverged`` [A]. The views stay valid across steps (the
         simulator copies the next state back into the same buffers).
         """
         A = self.msm.agent_count
@@ -94,6 +95,8 @@ class Simulator:
             return t.view(A, -1) if name.startswith("joint") else t.view(A, self.msm.body_count, -1)
         if name == "joint_target_q":
             return wp.to_torch(self.control.joint_target_q).view(A, -1)
+        if name == "joint_f":
+            return wp.to_torch(self._joint_f_per_agent)
         if name in ("muscle_excitation", "diverged"):
             return wp.to_torch(getattr(self, name))
         if name in MuscleState.__dataclass_fields__:

@@ -126,6 +126,16 @@ class MusculoskeletonSpec:
         return int(self.joint_dof_count.sum())
 
     @property
+    def joint_dof_names(self) -> list[str]:
+        """A name per DoF of joint_qd after the free root's six: the child body's, with the axis (x, y, z) of a
+        ball joint's, [D - 6]."""
+        names = []
+        for b in range(1, self.body_count):
+            count = int(self.joint_dof_count[b])
+            names += [self.body_name[b]] if count == 1 else [f"{self.body_name[b]}.{'xyz'[k]}" for k in range(count)]
+        return names
+
+    @property
     def total_mass(self) -> float:
         return float(self.body_mass.sum())
 
