@@ -23,7 +23,7 @@ phase, ``normative_band_fraction_reference_phase``); torch's CPU thread count, a
 ``reports/policy_joint_angles.png``. For the full range and every level it also tells which bodies cannot hold
 the reference cycle still, their contracted muscles' passive torque beyond what all their muscles pull against
 it (``reference_passive_load``, :mod:`gaitwarp.sim.passive_load`), and which cannot give, even at full activation,
-the joint torques the healthy walk's muscles gave (stride = cadence = 1; scaled by each body's weight and bone
+the joint torques the healthy walk's muscles gave (stride = cadence = 1; scaled by each body's weight and leg
 length), held still in that cycle's poses (``reference_muscle_demand``: weakness as well as contracture), with
 the fall rates of those and the others.
 ``--env KEY=VALUE`` runs the policy with that :class:`GaitEnvConfig`
@@ -64,14 +64,14 @@ DEMAND_PHASES = 20
 """Phases of the cycle at which the healthy walk's muscle torque is measured and other bodies' reach read."""
 
 
-def reference_passive_load(env: GaitEnv, fallen: np.ndarray) -> dict:
+def reference_passive_load(env: GaitEnv, holder: Simulator, fallen: np.ndarray) -> dict:
     """Which of the env's bodies [A] cannot hold the cycle the policy tracks (``env.reference``, bent by
     ``env.reference_offset``) still: somewhere on it (20 phases) the passive muscle torque at some DoF exceeds
     what all the muscles at full activation give against it
     (:func:`gaitwarp.sim.passive_load.reference_passive_ratio`); and how often those and the others fell
-    (``fallen`` [A]; None for an empty group). A policy walks those only off the reference."""
-    # A second state of the env's own model (its bodies), to hold the poses in.
-    ratio = reference_passive_ratio(Simulator(env.msm), env.reference, offset_at=env.reference_offset)
+    (``fallen`` [A]; None for an empty group), the poses held in ``holder``, a second state of the env's own
+    model. A policy walks those only off the reference."""
+    ratio = reference_passive_ratio(holder, env.reference, offset_at=env.reference_offset)
     worst = ratio.amax(dim=(0, 2)).cpu().numpy()
     unholdable = worst > 1.0
     return {"unholdable_share": float(unholdable.mean()),
@@ -98,33 +98,44 @@ def healthy_muscle_demand(phases: list[np.ndarray], upright: list[np.ndarray], m
     return sums / counts[:, None]
 
 
-def reference_muscle_demand(env: GaitEnv, demand: np.ndarray | None, fallen: np.ndarray) -> dict:
+def demand_scale(env: GaitEnv) -> torch.Tensor:
+    """What the healthy model's joint torques scale by on each of the env's bodies, [A]: its mass over the
+    model's times its leg length ratio (global times leg scale, as the env's requested speed), weight times
+    lever arm."""
+    msm = env.msm
+    mass = wp.to_torch(msm.model.body_mass).view(msm.agent_count, msm.body_count).sum(1)
+    _, _, global_scale, leg = env._gait_scales()
+    return mass / env.spec.total_mass * (global_scale * leg).to(mass.device)
+
+
+def reference_muscle_demand(env: GaitEnv, holder: Simulator, demand: np.ndarray | None, fallen: np.ndarray) -> dict:
     """Which of the env's bodies [A] cannot give, even at full activation, the joint torques the healthy walk's
-    muscles gave (``demand``, :func:`healthy_muscle_demand`) somewhere on the
-    cycle the policy tracks (``env.reference`` bent by ``env.reference_offset``, held still at each phase;
-    :func:`gaitwarp.sim.passive_load.reference_demand_ratio`), the demand scaled to each body by its mass times
-    its global bone-length scale (weight times lever arm); and how often those and the others fell (``fallen``
-    [A]; None for an empty group). Weakness breaks this bound where the passive holding bound does not look."""
+    muscles gave (``demand``, :func:`healthy_muscle_demand`, at stride = cadence = 1) somewhere on the cycle the
+    policy tracks (``env.reference`` bent by ``env.reference_offset``, on each body's own skeleton, stride and
+    cadence, held still at each phase in ``holder``, a second state of the env's model;
+    :func:`gaitwarp.sim.passive_load.reference_demand_ratio`), the demand scaled to each body
+    (:func:`demand_scale`); and how often those and the others fell (``fallen`` [A]; None for an empty group). Weakness
+    breaks this bound where the passive holding bound does not look. The median worst ratio is None where it is
+    infinite (the median body's muscles cannot turn some DoF the asked way at all)."""
     if demand is None:
         return {"too_weak_share": None, "median_worst_demand_to_reach": None, "fall_rate_strong_enough": None,
                 "fall_rate_too_weak": None, "worst_dofs": None}
-    msm = env.msm
-    mass = wp.to_torch(msm.model.body_mass).view(msm.agent_count, msm.body_count).sum(1)
-    length = msm.conditions.skeleton[:, msm.condition_layout.skeleton_names.index("global")].to(mass.device)
-    ratio = reference_demand_ratio(Simulator(msm), env.reference, torch.as_tensor(demand, dtype=torch.float32,
-                                                                                     device=mass.device),
-                                   scale=mass / env.spec.total_mass * length, offset_at=env.reference_offset)
+    scale = demand_scale(env)
+    ratio = reference_demand_ratio(holder, env.reference, torch.as_tensor(demand, dtype=torch.float32,
+                                                                          device=scale.device),
+                                   scale=scale, offset_at=env.reference_offset)
     worst_per_dof = ratio.amax(dim=0)  # [A, D - 6]
     worst = worst_per_dof.amax(dim=1).cpu().numpy()
     too_weak = worst > 1.0
+    median = float(np.median(worst))
     # Where the bodies fall short most often: the DoFs beyond reach in most bodies.
     short = (worst_per_dof > 1.0).float().mean(0).cpu().numpy()
     names = env.spec.joint_dof_names
     return {"too_weak_share": float(too_weak.mean()),
-            "median_worst_demand_to_reach": float(np.median(worst)),
+            "median_worst_demand_to_reach": median if np.isfinite(median) else None,
             "fall_rate_strong_enough": float(fallen[~too_weak].mean()) if (~too_weak).any() else None,
             "fall_rate_too_weak": float(fallen[too_weak].mean()) if too_weak.any() else None,
-            "worst_dofs": {names[d]: float(short[d]) for d in np.argsort(-short)[:3] if short[d] > 0}}
+            "worst_dofs": {names[d]: float(short[d]) for d in np.argsort(-short, kind="stable")[:3] if short[d] > 0}}
 
 
 def rollout(env: GaitEnv, policy: ActorCritic, seconds: float):
@@ -260,6 +271,7 @@ def main(argv=None):
     env_full, _ = policy_environment(args.policy, spec, reference, full, sampler, device=device.alias,
                                      env_options=options)
     fallen_f, fall_time_f = rollout(env_full, policy, args.seconds)[:2]
+    holder_f = Simulator(env_full.msm)  # a second state of the env's own model, to hold the poses in
     # Anatomies as the policy's training drew them at the level it reached, on the same grid: how far it
     # walks the bodies it has seen, against the healthy body and the full range that the targets ask for.
     payload = load_checkpoint(args.policy, map_location="cpu")
@@ -275,10 +287,12 @@ def main(argv=None):
         env_level, _ = policy_environment(args.policy, spec, reference, drawn, sampler, device=device.alias,
                                           env_options=options)
         fallen_l, fall_time_l = rollout(env_level, policy, args.seconds)[:2]
+        holder_l = Simulator(env_level.msm)
         level_sweep.append({"curriculum_level": level, "fall_rate": float(fallen_l.mean()),
                             "mean_time_to_fall_s": float(fall_time_l.mean()),
-                            "reference_passive_load": reference_passive_load(env_level, fallen_l),
-                            "reference_muscle_demand": reference_muscle_demand(env_level, demand, fallen_l)})
+                            "reference_passive_load": reference_passive_load(env_level, holder_l, fallen_l),
+                            "reference_muscle_demand": reference_muscle_demand(env_level, holder_l, demand,
+                                                                               fallen_l)})
 
     # Joint angles of the healthy gait (stride = cadence = 1) up to each agent's first fall (a fallen agent
     # restarts), each stride from its own right heel strike (gaitwarp.gait.strides.stride_cycle_angles), binned
@@ -306,10 +320,11 @@ def main(argv=None):
         "healthy_fall_rate": float(fallen_h.mean()), "full_range_fall_rate": float(fallen_f.mean()),
         "healthy_mean_time_to_fall_s": float(fall_time_h.mean()),
         "full_range_mean_time_to_fall_s": float(fall_time_f.mean()),
-        "full_range_reference_passive_load": reference_passive_load(env_full, fallen_f),
-        "full_range_reference_muscle_demand": reference_muscle_demand(env_full, demand, fallen_f),
-        # The yardstick: the bound on the healthy bodies whose walk gave the demand (all 9 strides and cadences).
-        "healthy_reference_muscle_demand": reference_muscle_demand(env, demand, fallen_h),
+        "full_range_reference_passive_load": reference_passive_load(env_full, holder_f, fallen_f),
+        "full_range_reference_muscle_demand": reference_muscle_demand(env_full, holder_f, demand, fallen_f),
+        # The yardstick: the bound on the healthy bodies, the centre cell's gave the demand, the other 8 cells'
+        # read it in their own strides' and cadences' poses.
+        "healthy_reference_muscle_demand": reference_muscle_demand(env, Simulator(env.msm), demand, fallen_h),
         "speed_rel_error": speed_error, "stride_rel_error": strides["stride_rel_error"],
         "cadence_rel_error": strides["cadence_rel_error"], "strides_before_first_fall": strides,
         "normative_band_fraction": fractions,

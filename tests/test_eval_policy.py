@@ -1,8 +1,16 @@
 """scripts/eval_policy.py's reading of the healthy walk's muscle torque by phase."""
 
 import numpy as np
+import torch
+
+from gaitwarp.learn.muscle_net import MuscleCoordinationNetwork
+from gaitwarp.learn.samplers import ConditionSampler
+from gaitwarp.sim.conditions import ConditionLayout, Conditions
+from gaitwarp.sim.gait_env import GaitEnv
+from gaitwarp.sim.reference_motion import ReferenceMotion
 
 from .conftest import load_script
+from .test_gait_env import network_input_size_for
 
 
 def test_healthy_muscle_demand_is_the_mean_upright_torque_of_the_chosen_agents_per_phase():
@@ -10,8 +18,8 @@ def test_healthy_muscle_demand_is_the_mean_upright_torque_of_the_chosen_agents_p
     bins = module.DEMAND_PHASES
     rng = np.random.default_rng(0)
     steps, agents, dofs = 3 * bins, 3, 2
-    # Phases within a quarter bin of each of the bins' centres, three times round the cycle (the last bin's
-    # samples also just below 1, which is phase 0's bin).
+    # Phases within a quarter bin of each of the bins' centres, three times round the cycle (bin 0's samples
+    # also just below 1, where they wrap round to it).
     centre = np.arange(steps) % bins / bins
     phases = [(centre[s] + rng.uniform(-0.24, 0.24, agents) / bins) % 1.0 for s in range(steps)]
     torque = [rng.normal(size=(agents, dofs)) for _ in range(steps)]
@@ -26,3 +34,23 @@ def test_healthy_muscle_demand_is_the_mean_upright_torque_of_the_chosen_agents_p
     # A phase no upright sample reached: no demand to read.
     down = [np.array([s % bins != 5, False, True]) for s in range(steps)]
     assert module.healthy_muscle_demand(phases, down, torque, chosen) is None
+
+
+def test_demand_scales_with_each_bodys_weight_and_leg_length(spec):
+    # Healthy: 1. Global scale 0.9: every body but the head (not globally scaled) 0.9^3 the mass, lever arms 0.9.
+    # Femurs 0.9 long: their mass 0.9 times, the leg scale the mean of femurs and tibias, 0.95.
+    layout = ConditionLayout.from_spec(spec)
+    conditions = Conditions.healthy(layout, 3, "cpu")
+    names = layout.skeleton_names
+    conditions.skeleton[1, names.index("global")] = 0.9
+    conditions.skeleton[2, [names.index("FemurL"), names.index("FemurR")]] = 0.9
+    net = MuscleCoordinationNetwork(network_input_size_for(spec), spec.muscle_count, hidden=(8,))
+    env = GaitEnv(spec, 3, ReferenceMotion.from_bvh(spec), net, ConditionSampler(layout), device="cpu",
+                  conditions=conditions)
+    mass = spec.body_mass.astype(float)
+    head = spec.body_name.index("Head")
+    femurs = [spec.body_name.index("FemurL"), spec.body_name.index("FemurR")]
+    total = mass.sum()
+    expected = [1.0, (0.9**3 * (total - mass[head]) + mass[head]) / total * 0.9,
+                (total - 0.1 * mass[femurs].sum()) / total * 0.95]
+    np.testing.assert_allclose(load_script("eval_policy").demand_scale(env).numpy(), expected, rtol=1e-5)

@@ -61,7 +61,7 @@ def test_one_legs_plantarflexor_contracture_leaves_its_ankle_unholdable_and_the_
         conditions.muscle_length[1, m] = float(layout.lower["muscle_length"][m])
     sim = Simulator(build_model(spec, 2, device="cpu", conditions=conditions))
     ratio = reference_passive_ratio(sim, reference, phases=4).numpy()
-    assert ratio.shape == (4, 2, 50)
+    assert ratio.shape == (4, 2, sim.msm.dof_count - 6)
     healthy, contracted = ratio[:, 0], ratio[:, 1]
     assert healthy.max() < 1.0  # the healthy body can hold its own reference cycle
     right, left = sagittal_coordinates(spec, "R"), sagittal_coordinates(spec, "L")
@@ -118,11 +118,20 @@ def test_reach_is_the_passive_torque_plus_each_sides_muscles_summed_one_by_one(s
 
 
 def test_demand_to_reach_ratio_on_each_side():
-    demand = torch.tensor([10.0, -10.0, 10.0, -10.0, 0.0])
-    lowest = torch.tensor([-30.0, -5.0, 4.0, 2.0, 0.0])
-    highest = torch.tensor([20.0, 40.0, 8.0, 9.0, 0.0])
-    # 10 of 20 up; 10 of 5 down; 10 of 8 up; down where even full activation leaves +2: out of reach; no demand.
-    np.testing.assert_allclose(demand_to_reach_ratio(demand, lowest, highest).numpy(), [0.5, 2.0, 1.25, np.inf, 0.0])
+    demand = torch.tensor([10.0, -10.0, 10.0, -10.0, 0.0, 1.0, -1.0, 0.0, 0.0, 5.0])
+    lowest = torch.tensor([-30.0, -5.0, 4.0, 2.0, 0.0, 4.0, -8.0, 1.0, -1.0, -2.0])
+    highest = torch.tensor([20.0, 40.0, 8.0, 9.0, 0.0, 8.0, -4.0, 3.0, 2.0, 0.0])
+    # 10 of 20 up; 10 of 5 down; 10 of 8 up; down where even full activation leaves +2: out of reach; no demand
+    # of a DoF with no reach; 1 up where relaxed it already gives 4; -1 where it gives -4 at the least; no
+    # demand where it gives 1 at the least; none where it can give 0; up where it cannot turn it up at all.
+    np.testing.assert_allclose(demand_to_reach_ratio(demand, lowest, highest).numpy(),
+                               [0.5, 2.0, 1.25, np.inf, 0.0, 4.0, 4.0, np.inf, 0.0, np.inf])
+    # Within reach exactly where lowest <= demand <= highest.
+    grid = torch.arange(-48, 49) / 4.0  # quarters, exact at the ends of the reach
+    low, high = torch.full_like(grid, -3.0), torch.full_like(grid, 7.0)
+    inside = (grid >= -3.0) & (grid <= 7.0)
+    assert torch.equal(demand_to_reach_ratio(grid, low, high) <= 1.0, inside)
+    assert torch.equal(demand_to_reach_ratio(grid, low + 5.0, high) <= 1.0, (grid >= 2.0) & (grid <= 7.0))
 
 
 def test_weak_calf_cannot_give_push_off_torque_and_the_other_leg_can(spec, layout):
@@ -144,12 +153,11 @@ def test_weak_calf_cannot_give_push_off_torque_and_the_other_leg_can(spec, layou
     demand = torch.zeros((4, sim.msm.dof_count - 6))
     demand[:, [right, left]] = float(plantar * 1.5 * spec.total_mass)
     ratio = reference_demand_ratio(sim, reference, demand).numpy()
-    assert ratio.shape == (4, 2, 50)
+    assert ratio.shape == (4, 2, sim.msm.dof_count - 6)
     healthy, weak = ratio[:, 0], ratio[:, 1]
     assert healthy[:, [right, left]].max() < 1.0
     assert np.all(weak[:, right] > 1.0)
     np.testing.assert_allclose(weak[:, left], healthy[:, left], rtol=1e-5)
-    assert np.all(ratio[:, :, [d for d in range(50) if d not in (right, left)]] == 0.0)  # no demand elsewhere
     # Per body, in proportion: twice the demand reads twice the ratio.
     doubled = reference_demand_ratio(sim, reference, demand, scale=torch.tensor([2.0, 1.0])).numpy()
     np.testing.assert_allclose(doubled[:, 0], 2.0 * healthy, rtol=1e-5)

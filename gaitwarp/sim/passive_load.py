@@ -56,14 +56,23 @@ def torque_reach(sim: Simulator) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 def demand_to_reach_ratio(demand: torch.Tensor, lowest: torch.Tensor, highest: torch.Tensor) -> torch.Tensor:
-    """A joint torque ``demand`` [N m] over the muscles' reach on its side (``highest`` where it is positive,
-    ``lowest`` where negative; :func:`torque_reach`), any shape they broadcast to. Above 1 the muscles cannot
-    give it; infinite where even full activation leaves the torque on the other side (the passive torque beyond
-    what they pull against it); 0 where the demand is 0 (a DoF no muscle crosses)."""
-    reach = torch.where(demand > 0.0, highest, lowest)
-    ratio = torch.where(demand * reach > 0.0, demand / torch.where(reach == 0.0, torch.ones_like(reach), reach),
-                        torch.full_like(demand, torch.inf))
-    return torch.where(demand == 0.0, torch.zeros_like(ratio), ratio)
+    """How far a joint torque ``demand`` [N m] lies beyond the muscles' reach [``lowest``, ``highest``]
+    (:func:`torque_reach`), any shape they broadcast to: at most 1 within it, above 1 outside. Beyond the far end
+    (weakness), the demand over the reach on its side; short of the near end (a contracture whose passive torque,
+    even with every muscle against it, stays above a demand of its own sign), that torque over the demand;
+    infinite where even full activation leaves the torque on the other side of 0; 0 where no torque is asked
+    of a DoF that can give none (one no muscle crosses)."""
+    # Mirrored so that the demand is positive: its reach on its side ``far``, the torque left relaxed ``near``.
+    positive = demand >= 0.0
+    far = torch.where(positive, highest, -lowest)
+    near = torch.where(positive, lowest, -highest)
+    asked = demand.abs()
+    tiny = torch.finfo(demand.dtype).tiny  # the divisions' zeros fall in the branches torch.where discards
+    beyond = torch.where(far > 0.0, asked / far.clamp(min=tiny), torch.full_like(asked, torch.inf))
+    short = torch.where(near > 0.0, near / asked.clamp(min=tiny), torch.zeros_like(asked))
+    ratio = torch.maximum(beyond, short)
+    zero = torch.where((lowest <= 0.0) & (highest >= 0.0), torch.zeros_like(ratio), torch.full_like(ratio, torch.inf))
+    return torch.where(demand == 0.0, zero, ratio)
 
 
 def _hold(sim: Simulator, q: torch.Tensor) -> None:
