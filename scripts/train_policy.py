@@ -99,6 +99,14 @@ class _EnvOptions:
         _check_same("env options", saved, dataclasses.asdict(self.config), "pass the same --env options")
 
 
+def options_note(config: GaitEnvConfig, source: str) -> str:
+    """One line naming the options of ``config`` other than the defaults and where they came from, so that a
+    run's log shows, say, an option a new run took from its ``--init-from`` file."""
+    defaults = dataclasses.asdict(GaitEnvConfig())
+    changed = [f"{k}={v}" for k, v in dataclasses.asdict(config).items() if v != defaults[k]]
+    return f"env options other than the defaults ({source}): {', '.join(changed) if changed else 'none'}"
+
+
 def env_config_from(options: list[str], base: dict | None = None) -> GaitEnvConfig:
     """GaitEnvConfig from ``base`` (a saved config, or the defaults) and KEY=VALUE overrides."""
     try:
@@ -214,6 +222,8 @@ def main(argv=None):
     # A resumed run keeps what it did; a new run from a policy file takes its options, newer ones at defaults.
     env_config = env_config_from(args.env, trained_env_options(resumed["extra"]["env_config"]) if resumed
                                  else init["env_config"] if init else None)
+    print(options_note(env_config, f"the checkpoint {checkpoint}" if resumed else
+                       f"{args.init_from}, then --env" if init else "--env"), flush=True)
     env = GaitEnv(spec, args.envs, reference, network, sampler, device=args.device, config=env_config,
                   seed=args.seed, curriculum_level=0.0, assistance_level=args.assistance)
     muscle_trainer = MuscleNetworkTrainer(network, arm_layout.entry_muscle, arm_layout.entry_dof, spec.dof_count,

@@ -329,6 +329,15 @@ def test_env_options_parse_booleans_and_policies_from_before_the_per_agent_curri
     assert module.env_config_from([], {"alive_reward": 0.2}).curriculum_per_agent is True
 
 
+def test_a_run_names_the_options_it_took_from_its_init_file():
+    module = load_script("train_policy")
+    inherited = module.env_config_from(["pose_weight=2"], {"reference_holding_ratio": 0.5})
+    note = module.options_note(inherited, "policy.pt, then --env")
+    assert note.startswith("env options other than the defaults (policy.pt, then --env): ")
+    assert "reference_holding_ratio=0.5" in note and "pose_weight=2.0" in note and "action_clip" not in note
+    assert module.options_note(module.env_config_from([]), "--env").endswith(": none")
+
+
 def test_gated_curriculum_widens_only_in_iterations_with_few_falls():
     import types
 
