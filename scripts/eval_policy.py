@@ -12,7 +12,8 @@ Rolls out the deterministic policy for
             from healthy, 0, to the full range, 1), on the healthy grid (``level_sweep``: where walking stops
             between the healthy body and the full range, comparable between policies whatever they trained at;
             every level draws with one seed, 13: each agent's body moves along one line from healthy to its
-            own level-1 draw as the level grows, so the levels differ by the level alone)
+            own level-1 draw as the level grows, so the levels differ by the level alone; with the fall rate
+            at each requested stride and cadence, ``fall_rate_by_gait``, as for ``trained_range``)
 for ``--seconds`` of simulated time each, and writes ``reports/policy_eval.json`` (fall rates, mean time
 to the first fall with agents that never fall counted at ``--seconds``, relative speed error of the agents
 that did not fall, relative stride-length and cycle-duration (cadence) errors of the strides the healthy
@@ -174,6 +175,13 @@ def rollout(env: GaitEnv, policy: ActorCritic, seconds: float):
             upright, {side: np.stack(v, 1) for side, v in heels.items()}, muscle_torque)
 
 
+def fall_rate_by_gait(fallen: np.ndarray, grid: np.ndarray) -> dict:
+    """Fall rate of the agents [A] at each requested stride and at each requested cadence of the grid
+    (``grid`` [A, 2]: stride, cadence ratios), keyed by the value: where on the gait range the bodies fall."""
+    return {name: {f"{value:g}": float(fallen[grid[:, column] == value].mean()) for value in GRID}
+            for column, name in enumerate(("stride", "cadence"))}
+
+
 def _speed_rel_error(speed: np.ndarray, target: np.ndarray, fallen: np.ndarray) -> float | None:
     """Mean relative error of the forward speed [m/s] of the agents that did not fall [A] (None if all fell)."""
     ok = ~fallen
@@ -265,7 +273,8 @@ def main(argv=None):
     centre = ((grid[:, 0] == 1.0) & (grid[:, 1] == 1.0)).cpu().numpy()
     demand = healthy_muscle_demand(phases, upright, muscle_torque, centre)
     healthy_strides = walk_strides(env, joint_q, upright, heels)
-    strides = stride_errors(env, reference, healthy_strides, grid.cpu().numpy())
+    grid_np = grid.cpu().numpy()
+    strides = stride_errors(env, reference, healthy_strides, grid_np)
     target_h = env.target_speed().cpu().numpy()
     full = sampler.sample(count, torch.Generator(device=torch_device).manual_seed(7), level=1.0)
     env_full, _ = policy_environment(args.policy, spec, reference, full, sampler, device=device.alias,
@@ -290,6 +299,7 @@ def main(argv=None):
         holder_l = Simulator(env_level.msm)
         level_sweep.append({"curriculum_level": level, "fall_rate": float(fallen_l.mean()),
                             "mean_time_to_fall_s": float(fall_time_l.mean()),
+                            "fall_rate_by_gait": fall_rate_by_gait(fallen_l, grid_np),
                             "reference_passive_load": reference_passive_load(env_level, holder_l, fallen_l),
                             "reference_muscle_demand": reference_muscle_demand(env_level, holder_l, demand,
                                                                                fallen_l)})
@@ -334,6 +344,7 @@ def main(argv=None):
         "trained_range": {"curriculum_level": env_trained.curriculum_level,
                           "level_per_agent": env_trained.config.curriculum_per_agent,
                           "fall_rate": float(fallen_t.mean()), "mean_time_to_fall_s": float(fall_time_t.mean()),
+                          "fall_rate_by_gait": fall_rate_by_gait(fallen_t, grid_np),
                           "speed_rel_error": _speed_rel_error(speed_t, env_trained.target_speed().cpu().numpy(),
                                                               fallen_t)},
         "level_sweep": level_sweep,

@@ -54,3 +54,14 @@ def test_demand_scales_with_each_bodys_weight_and_leg_length(spec):
     expected = [1.0, (0.9**3 * (total - mass[head]) + mass[head]) / total * 0.9,
                 (total - 0.1 * mass[femurs].sum()) / total * 0.95]
     np.testing.assert_allclose(load_script("eval_policy").demand_scale(env).numpy(), expected, rtol=1e-5)
+
+
+def test_fall_rate_by_gait_splits_the_grid_by_stride_and_by_cadence():
+    module = load_script("eval_policy")
+    grid = np.array([(s, c) for s in module.GRID for c in module.GRID]).repeat(2, 0)  # 2 agents a cell
+    # Every agent asked for the shortest stride falls, and one of each pair at the fastest cadence.
+    fallen = (grid[:, 0] == 0.75) | ((grid[:, 1] == 1.25) & (np.arange(len(grid)) % 2 == 0))
+    split = module.fall_rate_by_gait(fallen, grid)
+    assert list(split["stride"]) == ["0.75", "1", "1.25"] and list(split["cadence"]) == ["0.75", "1", "1.25"]
+    np.testing.assert_allclose(list(split["stride"].values()), [1.0, 1 / 6, 1 / 6])
+    np.testing.assert_allclose(list(split["cadence"].values()), [2 / 6, 2 / 6, 4 / 6])
