@@ -242,7 +242,7 @@ def _walk(spec, layout, policy_path: str, conditions, seconds: float, device, se
     from .export import GaitRecorder
     from .learn.samplers import ConditionSampler
     from .gait.strides import measure_strides
-    from .sim.gait_env import FOOT_BODIES, policy_environment, steps_to_first_fall
+    from .sim.gait_env import heel_bodies, policy_environment, steps_to_first_fall
     from .sim.reference_motion import ReferenceMotion
 
     if not os.path.isfile(policy_path):
@@ -254,7 +254,7 @@ def _walk(spec, layout, policy_path: str, conditions, seconds: float, device, se
     obs = env.reset()
     out = {"sim": env.sim, "recorder": recorder, "frame_rate": 1.0 / env.control_dt, "activations": [], "phases": [],
            "joint_q": [], "fell_after_s": None}
-    heel_body = {side: env.spec.body_index(name) for side, name in zip(("right", "left"), FOOT_BODIES)}
+    heel_body = heel_bodies(env.spec)
     heels = {side: [] for side in heel_body}
     recorder.capture()
     steps = int(round(seconds / env.control_dt))

@@ -87,9 +87,9 @@ def right_ankle_parts(env, actions: torch.Tensor) -> torch.Tensor:
 
 def passive_torque_summary(torque: torch.Tensor, names: list[str]) -> dict:
     """Passive muscle torque J^T P [N m] of agents [A, D] in a pose: the mean over agents of its largest
-    magnitude over the joints' DoFs (``names``, ``MusculoskeletonSpec.joint_dof_names``), and the three DoFs of the largest mean
-    magnitude. The free root's six rows are left out: the muscles pull the body on itself, and the root is no
-    joint a muscle turns."""
+    magnitude over the joints' DoFs (``names``, ``MusculoskeletonSpec.joint_dof_names``), and the three DoFs of
+    the largest mean magnitude. The free root's six rows are left out: the muscles pull the body on itself, and
+    the root is no joint a muscle turns."""
     magnitude = torque[:, 6:].abs()
     mean = magnitude.mean(0)
     top = mean.argsort(descending=True)[:3]

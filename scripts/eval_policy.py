@@ -53,7 +53,7 @@ from gaitwarp.learn.checkpoint import load_checkpoint  # noqa: E402
 from gaitwarp.learn.ppo import ActorCritic  # noqa: E402
 from gaitwarp.learn.samplers import ConditionSampler  # noqa: E402
 from gaitwarp.sim.conditions import ConditionLayout, Conditions  # noqa: E402
-from gaitwarp.sim.gait_env import (FOOT_BODIES, GaitEnv, env_options_from, policy_environment,  # noqa: E402
+from gaitwarp.sim.gait_env import (GaitEnv, env_options_from, heel_bodies, policy_environment,  # noqa: E402
                                    steps_to_first_fall, trained_conditions)
 from gaitwarp.sim.passive_load import reference_demand_ratio, reference_passive_ratio  # noqa: E402
 from gaitwarp.sim.reference_motion import ReferenceMotion  # noqa: E402
@@ -150,7 +150,7 @@ def rollout(env: GaitEnv, policy: ActorCritic, seconds: float):
     start = env.sim.torch("body_q")[:, 0, 2].clone()
     forward = start.clone()
     phases, joint_q, upright, muscle_torque, heels = [], [], [], [], {"left": [], "right": []}
-    heel_body = {side: env.spec.body_index(name) for side, name in zip(("right", "left"), FOOT_BODIES)}
+    heel_body = heel_bodies(env.spec)
     activation_sum = torch.zeros((), device=env.device)
     upright_steps = torch.zeros((), device=env.device)
 

@@ -21,10 +21,28 @@ def layout(spec):
     return ConditionLayout.from_spec(spec)
 
 
+def _muscle_by_muscle(sim) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per agent and joint DoF [A, D - 6], from the moment arms and tensions per unit activation (not J^T A):
+    tau_p = sum over the DoF's muscles of r_m * F_p,m, and the sums of r_m * F_a,m over the muscles turning it
+    the negative and the positive way."""
+    arm = sim.torch("moment_arm").numpy()
+    active, passive = sim.torch("active_tension").numpy(), sim.torch("passive_tension").numpy()
+    entry_dof, entry_muscle = sim.msm.muscles.entry_dof.numpy(), sim.msm.muscles.entry_muscle.numpy()
+    A, D = sim.msm.agent_count, sim.msm.dof_count
+    tau_p, negative, positive = (np.zeros((A, D - 6)) for _ in range(3))
+    for a in range(A):
+        for d in range(6, D):
+            entries = np.flatnonzero(entry_dof == d)
+            r, m = arm[a, entries], entry_muscle[entries]
+            torques = r * active[a, m]
+            tau_p[a, d - 6] = np.sum(r * passive[a, m])
+            negative[a, d - 6], positive[a, d - 6] = np.sum(torques[torques < 0]), np.sum(torques[torques > 0])
+    return tau_p, negative, positive
+
+
 def test_ratio_is_the_passive_torque_over_the_muscles_summed_one_by_one(spec, layout):
-    # A contracted body in a stepping pose, against the ratio recomputed muscle by muscle from the moment arms
-    # and tensions per unit activation (not J^T A): tau_a = sum over the DoF's muscles of r_m * F_a,m on the
-    # side opposing tau_p = sum r_m * F_p,m.
+    # A contracted body in a stepping pose, against the ratio recomputed muscle by muscle: tau_p over the active
+    # torque on the side opposing it.
     conditions = Conditions.healthy(layout, 2, "cpu")
     conditions.muscle_length[1] = torch.as_tensor(layout.lower["muscle_length"], dtype=torch.float32)
     sim = Simulator(build_model(spec, 2, device="cpu", conditions=conditions))
@@ -33,19 +51,10 @@ def test_ratio_is_the_passive_torque_over_the_muscles_summed_one_by_one(spec, la
     sim.reset(joint_q=q)
     sim.eval_jacobians()
     ratio = passive_to_active_ratio(sim).numpy()
-    arm = sim.torch("moment_arm").numpy()
-    active, passive = sim.torch("active_tension").numpy(), sim.torch("passive_tension").numpy()
-    entry_dof, entry_muscle = sim.msm.muscles.entry_dof.numpy(), sim.msm.muscles.entry_muscle.numpy()
-    D = sim.msm.dof_count
-    expected = np.zeros((2, D - 6))
-    for a in range(2):
-        for d in range(6, D):
-            entries = np.flatnonzero(entry_dof == d)
-            r, m = arm[a, entries], entry_muscle[entries]
-            tau_p = float(np.sum(r * passive[a, m]))
-            torques = r * active[a, m]
-            opposing = -np.sum(torques[torques < 0]) if tau_p > 0 else np.sum(torques[torques > 0])
-            expected[a, d - 6] = 0.0 if tau_p == 0 else abs(tau_p) / opposing
+    tau_p, negative, positive = _muscle_by_muscle(sim)
+    opposing = np.where(tau_p > 0, -negative, positive)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        expected = np.where(tau_p == 0, 0.0, np.abs(tau_p) / opposing)
     np.testing.assert_allclose(ratio, expected, rtol=2e-4, atol=1e-6)
     assert ratio[1].max() > 1.0 > ratio[0].max()  # the full contracture somewhere beyond holding
 
@@ -99,17 +108,8 @@ def test_reach_is_the_passive_torque_plus_each_sides_muscles_summed_one_by_one(s
     sim.reset(joint_q=q)
     sim.eval_jacobians()
     lowest, highest = (t.numpy() for t in torque_reach(sim))
-    arm = sim.torch("moment_arm").numpy()
-    active, passive = sim.torch("active_tension").numpy(), sim.torch("passive_tension").numpy()
-    entry_dof, entry_muscle = sim.msm.muscles.entry_dof.numpy(), sim.msm.muscles.entry_muscle.numpy()
-    D = sim.msm.dof_count
-    expected = np.zeros((2, 2, D - 6))
-    for a in range(2):
-        for d in range(6, D):
-            entries = np.flatnonzero(entry_dof == d)
-            r, m = arm[a, entries], entry_muscle[entries]
-            tau_p, torques = float(np.sum(r * passive[a, m])), r * active[a, m]
-            expected[:, a, d - 6] = tau_p + np.sum(torques[torques < 0]), tau_p + np.sum(torques[torques > 0])
+    tau_p, negative, positive = _muscle_by_muscle(sim)
+    expected = np.stack([tau_p + negative, tau_p + positive])
     scale = np.abs(expected).max()
     np.testing.assert_allclose(lowest, expected[0], rtol=2e-4, atol=1e-5 * scale)
     np.testing.assert_allclose(highest, expected[1], rtol=2e-4, atol=1e-5 * scale)

@@ -9,6 +9,7 @@ import torch
 
 from gaitwarp.gait.angles import phase_binned_angles
 from gaitwarp.gait.strides import cycle_phase, measure_strides, stride_cycle_angles
+from gaitwarp.sim.gait_env import heel_bodies
 from gaitwarp.sim.reference_motion import ReferenceMotion, body_transforms
 from gaitwarp.sim.rotations import quat_mul, quat_rotate
 
@@ -104,7 +105,7 @@ def test_stride_cycle_angles_are_the_cycle_binned_at_its_known_phase(spec, refer
     phase = 0.3 + t / reference.cycle_duration_ref
     q = reference.pose(torch.tensor(phase, dtype=torch.float32))[0].numpy().astype(np.float64)
     origin = body_transforms(spec, q)[1]
-    heels = {side: origin[:, spec.body_index("Talus" + s)] for side, s in (("left", "L"), ("right", "R"))}
+    heels = {side: origin[:, body] for side, body in heel_bodies(spec).items()}
     walks = [(q[k], measure_strides(q[k, :7], {s: h[k] for s, h in heels.items()}, rate).heel_strike["right"])
              for k in (slice(0, 160), slice(160, None))]
     measured = stride_cycle_angles(spec, walks, rate, "R")  # two walks, pooled

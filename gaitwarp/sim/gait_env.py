@@ -636,6 +636,12 @@ class GaitEnv(VecEnv):
         return mask
 
 
+def heel_bodies(spec: MusculoskeletonSpec) -> dict[str, int]:
+    """The body index of each foot's heel (:data:`FOOT_BODIES`), keyed "right" and "left", as
+    :func:`gaitwarp.gait.strides.measure_strides` takes the heels."""
+    return {side: spec.body_index(name) for side, name in zip(("right", "left"), FOOT_BODIES)}
+
+
 def fallen_agents(sim: Simulator, config: GaitEnvConfig) -> torch.Tensor:
     """Agents of ``sim`` that fell or diverged, [A] bool: the pelvis below ``config.pelvis_fall_ratio`` x its
     standing height, the head below ``config.head_fall_ratio`` x its own, a divergence flag or a non-finite

@@ -85,8 +85,8 @@ class Simulator:
 
         Names: ``joint_q`` [A, coords], ``joint_qd`` [A, dofs], ``body_q`` [A, bodies, 7], ``body_qd``
         [A, bodies, 6], any :class:`MuscleState` field, ``muscle_excitation`` [A, M], ``joint_f`` [A, dofs]
-        (the generalized muscle forces of the last substep [N m], 0 on the root; a reset leaves them), ``joint_target_q`` [A, dofs]
-        (PD-actuated models), ``diverged`` [A]. The views stay valid across steps (the
+        (the generalized muscle forces of the last substep [N m], 0 on the root; a reset leaves them),
+        ``joint_target_q`` [A, dofs] (PD-actuated models), ``diverged`` [A]. The views stay valid across steps (the
         simulator copies the next state back into the same buffers).
         """
         A = self.msm.agent_count
