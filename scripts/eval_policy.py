@@ -57,7 +57,6 @@ from gaitwarp.sim.gait_env import (GaitEnv, env_options_from, heel_bodies, polic
                                    steps_to_first_fall, trained_conditions)
 from gaitwarp.sim.passive_load import reference_demand_ratio, reference_passive_ratio  # noqa: E402
 from gaitwarp.sim.reference_motion import ReferenceMotion  # noqa: E402
-from gaitwarp.sim.simulator import Simulator  # noqa: E402
 from gaitwarp.sim.usd_asset import load_usd_asset  # noqa: E402
 
 GRID = (0.75, 1.0, 1.25)
@@ -65,14 +64,14 @@ DEMAND_PHASES = 20
 """Phases of the cycle at which the healthy walk's muscle torque is measured and other bodies' reach read."""
 
 
-def reference_passive_load(env: GaitEnv, holder: Simulator, fallen: np.ndarray) -> dict:
+def reference_passive_load(env: GaitEnv, fallen: np.ndarray) -> dict:
     """Which of the env's bodies [A] cannot hold the cycle the policy tracks (``env.reference``, bent by
     ``env.reference_offset``) still: somewhere on it (20 phases) the passive muscle torque at some DoF exceeds
     what all the muscles at full activation give against it
     (:func:`gaitwarp.sim.passive_load.reference_passive_ratio`); and how often those and the others fell
-    (``fallen`` [A]; None for an empty group), the poses held in ``holder``, a second state of the env's own
-    model. A policy walks those only off the reference."""
-    ratio = reference_passive_ratio(holder, env.reference, offset_at=env.reference_offset)
+    (``fallen`` [A]; None for an empty group), the poses held in ``env.pose_holder``. A policy walks those only
+    off the reference."""
+    ratio = reference_passive_ratio(env.pose_holder, env.reference, offset_at=env.reference_offset)
     worst = ratio.amax(dim=(0, 2)).cpu().numpy()
     unholdable = worst > 1.0
     return {"unholdable_share": float(unholdable.mean()),
@@ -103,17 +102,15 @@ def demand_scale(env: GaitEnv) -> torch.Tensor:
     """What the healthy model's joint torques scale by on each of the env's bodies, [A]: its mass over the
     model's times its leg length ratio (global times leg scale, as the env's requested speed), weight times
     lever arm."""
-    msm = env.msm
-    mass = wp.to_torch(msm.model.body_mass).view(msm.agent_count, msm.body_count).sum(1)
-    _, _, global_scale, leg = env._gait_scales()
-    return mass / env.spec.total_mass * (global_scale * leg).to(mass.device)
+    mass = env.body_mass.sum(1)
+    return mass / env.spec.total_mass * env.length_scale().to(mass.device)
 
 
-def reference_muscle_demand(env: GaitEnv, holder: Simulator, demand: np.ndarray | None, fallen: np.ndarray) -> dict:
+def reference_muscle_demand(env: GaitEnv, demand: np.ndarray | None, fallen: np.ndarray) -> dict:
     """Which of the env's bodies [A] cannot give, even at full activation, the joint torques the healthy walk's
     muscles gave (``demand``, :func:`healthy_muscle_demand`, at stride = cadence = 1) somewhere on the cycle the
     policy tracks (``env.reference`` bent by ``env.reference_offset``, on each body's own skeleton, stride and
-    cadence, held still at each phase in ``holder``, a second state of the env's model;
+    cadence, held still at each phase in ``env.pose_holder``;
     :func:`gaitwarp.sim.passive_load.reference_demand_ratio`), the demand scaled to each body
     (:func:`demand_scale`); and how often those and the others fell (``fallen`` [A]; None for an empty group). Weakness
     breaks this bound where the passive holding bound does not look. The median worst ratio is None where it is
@@ -122,9 +119,9 @@ def reference_muscle_demand(env: GaitEnv, holder: Simulator, demand: np.ndarray 
         return {"too_weak_share": None, "median_worst_demand_to_reach": None, "fall_rate_strong_enough": None,
                 "fall_rate_too_weak": None, "worst_dofs": None}
     scale = demand_scale(env)
-    ratio = reference_demand_ratio(holder, env.reference, torch.as_tensor(demand, dtype=torch.float32,
-                                                                          device=scale.device),
-                                   scale=scale, offset_at=env.reference_offset)
+    demand = torch.as_tensor(demand, dtype=torch.float32, device=scale.device)
+    ratio = reference_demand_ratio(env.pose_holder, env.reference, demand, scale=scale,
+                                   offset_at=env.reference_offset)
     worst_per_dof = ratio.amax(dim=0)  # [A, D - 6]
     worst = worst_per_dof.amax(dim=1).cpu().numpy()
     too_weak = worst > 1.0
@@ -280,7 +277,6 @@ def main(argv=None):
     env_full, _ = policy_environment(args.policy, spec, reference, full, sampler, device=device.alias,
                                      env_options=options)
     fallen_f, fall_time_f = rollout(env_full, policy, args.seconds)[:2]
-    holder_f = Simulator(env_full.msm)  # a second state of the env's own model, to hold the poses in
     # Anatomies as the policy's training drew them at the level it reached, on the same grid: how far it
     # walks the bodies it has seen, against the healthy body and the full range that the targets ask for.
     payload = load_checkpoint(args.policy, map_location="cpu")
@@ -296,13 +292,11 @@ def main(argv=None):
         env_level, _ = policy_environment(args.policy, spec, reference, drawn, sampler, device=device.alias,
                                           env_options=options)
         fallen_l, fall_time_l = rollout(env_level, policy, args.seconds)[:2]
-        holder_l = Simulator(env_level.msm)
         level_sweep.append({"curriculum_level": level, "fall_rate": float(fallen_l.mean()),
                             "mean_time_to_fall_s": float(fall_time_l.mean()),
                             "fall_rate_by_gait": fall_rate_by_gait(fallen_l, grid_np),
-                            "reference_passive_load": reference_passive_load(env_level, holder_l, fallen_l),
-                            "reference_muscle_demand": reference_muscle_demand(env_level, holder_l, demand,
-                                                                               fallen_l)})
+                            "reference_passive_load": reference_passive_load(env_level, fallen_l),
+                            "reference_muscle_demand": reference_muscle_demand(env_level, demand, fallen_l)})
 
     # Joint angles of the healthy gait (stride = cadence = 1) up to each agent's first fall (a fallen agent
     # restarts), each stride from its own right heel strike (gaitwarp.gait.strides.stride_cycle_angles), binned
@@ -330,11 +324,11 @@ def main(argv=None):
         "healthy_fall_rate": float(fallen_h.mean()), "full_range_fall_rate": float(fallen_f.mean()),
         "healthy_mean_time_to_fall_s": float(fall_time_h.mean()),
         "full_range_mean_time_to_fall_s": float(fall_time_f.mean()),
-        "full_range_reference_passive_load": reference_passive_load(env_full, holder_f, fallen_f),
-        "full_range_reference_muscle_demand": reference_muscle_demand(env_full, holder_f, demand, fallen_f),
+        "full_range_reference_passive_load": reference_passive_load(env_full, fallen_f),
+        "full_range_reference_muscle_demand": reference_muscle_demand(env_full, demand, fallen_f),
         # The yardstick: the bound on the healthy bodies, the centre cell's gave the demand, the other 8 cells'
         # read it in their own strides' and cadences' poses.
-        "healthy_reference_muscle_demand": reference_muscle_demand(env, Simulator(env.msm), demand, fallen_h),
+        "healthy_reference_muscle_demand": reference_muscle_demand(env, demand, fallen_h),
         "speed_rel_error": speed_error, "stride_rel_error": strides["stride_rel_error"],
         "cadence_rel_error": strides["cadence_rel_error"], "strides_before_first_fall": strides,
         "normative_band_fraction": fractions,

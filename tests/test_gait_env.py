@@ -234,7 +234,7 @@ def test_balance_feedback_adds_its_offsets_to_the_pd_targets(spec, reference):
         env.reset()
     state = balanced.sim.torch("body_q").clone(), balanced.sim.torch("body_qd").clone()
     torch.testing.assert_close(state[0], plain.sim.torch("body_q"))  # same seed, same start
-    expected = balanced.balance.offsets(*state, balanced._body_mass, balanced.phase, balanced.target_speed(),
+    expected = balanced.balance.offsets(*state, balanced.body_mass, balanced.phase, balanced.target_speed(),
                                         balanced.balance_gains)
     assert expected.abs().max() > 1e-3
     actions = torch.full((3, plain.num_actions), 0.5)
@@ -259,7 +259,7 @@ def test_stance_ankle_offset_from_the_reference_pose(spec, reference):
         targets[name] = wp.to_torch(env.controller.target_q) - reference_q[:, 7:]
     speed_only = torch.where(torch.tensor([n == "stance_ankle_flexion_per_velocity" for n in GAIN_NAMES]),
                              relative.balance_gains, 0.0)
-    speed_term = relative.balance.offsets(*state, relative._body_mass, relative.phase, relative.target_speed(),
+    speed_term = relative.balance.offsets(*state, relative.body_mass, relative.phase, relative.target_speed(),
                                           speed_only)
     ankles = [sagittal_coordinates(spec, side)["ankle"] - 7 for side in ("R", "L")]
     others = [c for c in range(targets["raw"].shape[1]) if c not in ankles]

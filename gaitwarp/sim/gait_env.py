@@ -195,6 +195,8 @@ class GaitEnv(VecEnv):
             conditions = self._draw_conditions(num_envs)
         self.msm = build_model(spec, num_envs, device=device, conditions=conditions)
         self.sim = Simulator(self.msm, sim_config)
+        self._sim_config = sim_config
+        self._pose_holder = None
         self.device = self.generator_device
         if self.sim.device.is_cuda:
             # All torch work of the environment on Warp's stream: ordered with the kernels, capturable.
@@ -236,7 +238,8 @@ class GaitEnv(VecEnv):
         gains[STANCE_ANKLE_GAINS] *= self.config.stance_ankle_feedback
         self.balance_gains = self.config.balance_feedback * gains.repeat(num_envs, 1)
         """Balance-feedback gains of each agent, [A, 10] (:data:`gaitwarp.sim.balance.GAIN_NAMES`)."""
-        self._body_mass = wp.to_torch(self.msm.model.body_mass).view(num_envs, self.msm.body_count)
+        self.body_mass = wp.to_torch(self.msm.model.body_mass).view(num_envs, self.msm.body_count)
+        """Each agent's body masses [kg], [A, bodies] (a view of its model's)."""
         if self.config.unassisted_every < 1:
             raise ValueError(f"GaitEnvConfig.unassisted_every must be >= 1 (1: no agent assisted), "
                              f"got {self.config.unassisted_every}")
@@ -254,8 +257,6 @@ class GaitEnv(VecEnv):
         """Offsets [rad] of each agent's reference coordinates at :data:`HOLDING_PHASES` phases, [phases, A,
         coords] (``reference_holding_ratio``; None without)."""
         if self.config.reference_holding_ratio > 0.0:
-            # A second state of the same model, to try poses in without touching the agents' own.
-            self._holding_sim = Simulator(self.msm, sim_config)
             self._holding_groups = [[sagittal_coordinates(spec, side)[joint] for side in ("R", "L")]
                                     for joint in ("ankle", "knee", "hip")]
             self._holding_candidates = torch.tensor(HOLDING_OFFSETS, device=self.device)
@@ -272,10 +273,24 @@ class GaitEnv(VecEnv):
         names = self.msm.condition_layout.skeleton_names
         return c.gait[:, 0], c.gait[:, 1], c.skeleton[:, names.index("global")], leg_scale(c.skeleton, names)
 
+    def length_scale(self) -> torch.Tensor:
+        """Each agent's leg length over the model's, [A]: its global bone-length scale x its leg scale."""
+        _, _, global_scale, leg_scale = self._gait_scales()
+        return global_scale * leg_scale
+
     def target_speed(self) -> torch.Tensor:
-        """Forward speed each agent is asked for [m/s], [A]: reference speed x stride x cadence x leg scale."""
-        stride, cadence, global_scale, leg_scale = self._gait_scales()
-        return self.reference.speed(stride, cadence, global_scale * leg_scale)
+        """Forward speed each agent is asked for [m/s], [A]: reference speed x stride x cadence x
+        :meth:`length_scale`."""
+        stride, cadence, _, _ = self._gait_scales()
+        return self.reference.speed(stride, cadence, self.length_scale())
+
+    @property
+    def pose_holder(self) -> Simulator:
+        """A second state of the env's own model (its bodies), to hold poses in without touching the agents'
+        own (``reference_holding_ratio``'s offsets, ``eval_policy.py``'s bounds); made on first use."""
+        if self._pose_holder is None:
+            self._pose_holder = Simulator(self.msm, self._sim_config)
+        return self._pose_holder
 
     def _normalized_conditions(self) -> torch.Tensor:
         c = self.msm.conditions
@@ -402,7 +417,7 @@ class GaitEnv(VecEnv):
 
     def _holding_offsets(self) -> torch.Tensor:
         """The ``reference_holding_ratio`` offsets of every agent's current anatomy, [phases, A, coords]."""
-        return holding_offsets(self._holding_sim, self.reference, self._holding_groups,
+        return holding_offsets(self.pose_holder, self.reference, self._holding_groups,
                                threshold=self.config.reference_holding_ratio, candidates=self._holding_candidates,
                                phases=HOLDING_PHASES)
 
@@ -529,7 +544,7 @@ class GaitEnv(VecEnv):
         if not cfg.balance_feedback:
             return reference_q, residual, torch.zeros_like(residual)
         reference_body_q = self._reference_body_q(reference_q) if cfg.stance_ankle_offset == "reference" else None
-        feedback = self.balance.offsets(self.sim.torch("body_q"), self.sim.torch("body_qd"), self._body_mass,
+        feedback = self.balance.offsets(self.sim.torch("body_q"), self.sim.torch("body_qd"), self.body_mass,
                                         self.phase, self.target_speed(), self.balance_gains, reference_body_q)
         return reference_q, residual, feedback
 
