@@ -62,6 +62,8 @@ from gaitwarp.sim.usd_asset import load_usd_asset  # noqa: E402
 GRID = (0.75, 1.0, 1.25)
 DEMAND_PHASES = 20
 """Phases of the cycle at which the healthy walk's muscle torque is measured and other bodies' reach read."""
+STOP_CHECK_STEPS = 30
+"""Control steps between the rollout's checks whether every agent has fallen (each check waits for the device)."""
 
 
 def reference_passive_load(env: GaitEnv, fallen: np.ndarray) -> dict:
@@ -146,6 +148,7 @@ def rollout(env: GaitEnv, policy: ActorCritic, seconds: float):
     obs = env.reset()
     start = env.sim.torch("body_q")[:, 0, 2].clone()
     forward = start.clone()
+    # Kept on the device and copied to the host once at the end: no transfer inside the control loop.
     phases, joint_q, upright, muscle_torque, heels = [], [], [], [], {"left": [], "right": []}
     heel_body = heel_bodies(env.spec)
     activation_sum = torch.zeros((), device=env.device)
@@ -153,23 +156,30 @@ def rollout(env: GaitEnv, policy: ActorCritic, seconds: float):
 
     def record(up: torch.Tensor) -> bool:
         forward.copy_(torch.where(up, env.sim.torch("body_q")[:, 0, 2], forward))  # frozen at the first fall
-        phases.append((env.phase % 1.0).cpu().numpy())
-        # Copies: on the CPU, .cpu().numpy() would alias the live mask and the simulator's buffer.
-        upright.append(up.cpu().numpy().copy())
-        joint_q.append(env.sim.torch("joint_q").cpu().numpy().copy())
-        muscle_torque.append(env.sim.torch("joint_f")[:, 6:].cpu().numpy().copy())
+        phases.append(env.phase % 1.0)
+        # Clones: the mask and the simulator's buffers change in place at the next step.
+        upright.append(up.clone())
+        joint_q.append(env.sim.torch("joint_q").clone())
+        muscle_torque.append(env.sim.torch("joint_f")[:, 6:].clone())
         for side, body in heel_body.items():
-            heels[side].append(env.sim.torch("body_q")[:, body, :3].cpu().numpy().copy())
+            heels[side].append(env.sim.torch("body_q")[:, body, :3].clone())
         activation_sum.add_((env.sim.torch("activation").mean(1) * up).sum())
         upright_steps.add_(up.sum())
-        return not bool(up.any())  # once every agent has fallen, later steps change nothing reported
+        # Once every agent has fallen, later steps change nothing reported; asked every STOP_CHECK_STEPS steps
+        # (a host sync each time).
+        return len(upright) % STOP_CHECK_STEPS == 0 and not bool(up.any())
 
     count = steps_to_first_fall(env, obs, policy.act_inference, steps, record)
     fallen = (count < steps).cpu().numpy()
     time_to_fall = np.where(fallen, (count.cpu().numpy() + 1) * env.control_dt, seconds)
     mean_activation = float(activation_sum / upright_steps.clamp(min=1))
-    return (fallen, time_to_fall, ((forward - start) / seconds).cpu().numpy(), mean_activation, phases, joint_q,
-            upright, {side: np.stack(v, 1) for side, v in heels.items()}, muscle_torque)
+
+    def host(per_step: list[torch.Tensor]) -> list[np.ndarray]:
+        return list(torch.stack(per_step).cpu().numpy())
+
+    return (fallen, time_to_fall, ((forward - start) / seconds).cpu().numpy(), mean_activation, host(phases),
+            host(joint_q), host(upright), {side: np.stack(host(v), 1) for side, v in heels.items()},
+            host(muscle_torque))
 
 
 def fall_rate_by_gait(fallen: np.ndarray, grid: np.ndarray) -> dict:
@@ -198,8 +208,8 @@ def stride_errors(env: GaitEnv, reference: ReferenceMotion, strides: list[Stride
     """Each agent's ``strides`` (:func:`walk_strides`) against its request: the relative errors of stride
     length and cycle duration (mean over an agent's strides, then over the agents with one), and per grid
     cell (stride, cadence) the achieved ratios (length / requested, requested duration / duration)."""
-    stride, cadence, global_scale, leg = (x.cpu().numpy() for x in env._gait_scales())
-    length_wanted = reference.stride_length * stride * global_scale * leg
+    stride, cadence = env.msm.conditions.gait.T.cpu().numpy()
+    length_wanted = reference.stride_length * stride * env.length_scale().cpu().numpy()
     duration_wanted = reference.cycle_duration(cadence)
     length_ratio = [s.length / length_wanted[a] for a, s in enumerate(strides)]
     cadence_ratio = [duration_wanted[a] / s.duration for a, s in enumerate(strides)]

@@ -1,9 +1,11 @@
-"""scripts/eval_policy.py's reading of the healthy walk's muscle torque by phase."""
+"""scripts/eval_policy.py: its rollout's records, the stride errors, the healthy walk's muscle torque by phase."""
 
 import numpy as np
 import torch
 
+from gaitwarp.gait.strides import Strides
 from gaitwarp.learn.muscle_net import MuscleCoordinationNetwork
+from gaitwarp.learn.ppo import ActorCritic, ActorCriticConfig
 from gaitwarp.learn.samplers import ConditionSampler
 from gaitwarp.sim.conditions import ConditionLayout, Conditions
 from gaitwarp.sim.gait_env import GaitEnv
@@ -65,3 +67,54 @@ def test_fall_rate_by_gait_splits_the_grid_by_stride_and_by_cadence():
     assert list(split["stride"]) == ["0.75", "1", "1.25"] and list(split["cadence"]) == ["0.75", "1", "1.25"]
     np.testing.assert_allclose(list(split["stride"].values()), [1.0, 1 / 6, 1 / 6])
     np.testing.assert_allclose(list(split["cadence"].values()), [2 / 6, 2 / 6, 4 / 6])
+
+
+def _env(spec, conditions):
+    net = MuscleCoordinationNetwork(network_input_size_for(spec), spec.muscle_count, hidden=(8,))
+    return GaitEnv(spec, conditions.gait.shape[0], ReferenceMotion.from_bvh(spec), net,
+                   ConditionSampler(ConditionLayout.from_spec(spec)), device="cpu", conditions=conditions)
+
+
+def test_rollout_records_every_step_on_the_host_and_ends_in_the_envs_state(spec):
+    module = load_script("eval_policy")
+    env = _env(spec, Conditions.healthy(ConditionLayout.from_spec(spec), 2, "cpu"))
+    policy = ActorCritic(env.num_obs, env.num_actions, ActorCriticConfig(actor_hidden=(8,), critic_hidden=(8,)))
+    seconds = 0.3
+    steps = int(round(seconds / env.control_dt))
+    fallen, time_to_fall, speed, activation, phases, joint_q, upright, heels, muscle_torque = module.rollout(
+        env, policy, seconds)
+    assert len(phases) == len(joint_q) == len(upright) == len(muscle_torque) == steps
+    assert joint_q[0].shape == (2, env.sim.torch("joint_q").shape[1]) and heels["left"].shape == (2, steps, 3)
+    assert all(isinstance(x, np.ndarray) for x in (*phases, *joint_q, *upright, *muscle_torque))
+    # Each step its own copy (not one live buffer seen `steps` times), the last one the env's state now.
+    assert not np.allclose(joint_q[0], joint_q[-1])
+    np.testing.assert_array_equal(joint_q[-1], env.sim.torch("joint_q").numpy())
+    np.testing.assert_array_equal(muscle_torque[-1], env.sim.torch("joint_f")[:, 6:].numpy())
+    # Upright is a prefix of the steps; time to the fall follows from it.
+    up = np.stack(upright, 1)
+    assert (np.diff(up.astype(int), axis=1) <= 0).all()
+    expected_time = np.where(fallen, (up.sum(1) + 1) * env.control_dt, seconds)
+    np.testing.assert_allclose(time_to_fall, expected_time)
+    assert 0.0 < activation < 1.0 and np.isfinite(speed).all()
+
+
+def test_stride_errors_read_each_request_scaled_to_the_body(spec):
+    module = load_script("eval_policy")
+    layout = ConditionLayout.from_spec(spec)
+    conditions = Conditions.healthy(layout, 2, "cpu")
+    conditions.gait[1] = torch.tensor([1.25, 0.75])
+    conditions.skeleton[1, layout.skeleton_names.index("global")] = 0.9
+    env = _env(spec, conditions)
+    reference = env.reference
+    # Agent 0 healthy: three strides 10 % long, on time. Agent 1: the requested length (x 1.25 x its 0.9 legs)
+    # in 4/3 of the reference cycle, as cadence 0.75 asks.
+    strides = [Strides({}, np.full(3, 1.1 * reference.stride_length), np.full(3, reference.cycle_duration())),
+               Strides({}, np.full(2, 1.25 * 0.9 * reference.stride_length),
+                       np.full(2, reference.cycle_duration() / 0.75))]
+    grid = np.array([[1.0, 1.0], [1.25, 0.75]])
+    errors = module.stride_errors(env, reference, strides, grid)
+    np.testing.assert_allclose(errors["stride_rel_error"], 0.05, rtol=1e-5)  # mean of 0.1 and 0
+    np.testing.assert_allclose(errors["cadence_rel_error"], 0.0, atol=1e-6)
+    assert errors["agents_with_strides"] == 2 and errors["strides"] == 5
+    cell = next(c for c in errors["grid"] if (c["stride"], c["cadence"]) == (1.25, 0.75))
+    np.testing.assert_allclose([cell["stride_ratio"], cell["cadence_ratio"]], [1.0, 1.0], rtol=1e-5)
