@@ -17,6 +17,7 @@ from gaitwarp.learn.ppo import (
     PPO,
     ActorCritic,
     ActorCriticConfig,
+    DeadNetworkError,
     EmpiricalNormalization,
     PPOConfig,
     RolloutStorage,
@@ -27,6 +28,7 @@ from gaitwarp.learn.ppo import (
     gaussian_entropy,
     gaussian_kl,
     gaussian_log_prob,
+    live_unit_shares,
 )
 
 from .conftest import load_script
@@ -372,6 +374,53 @@ def test_ppo_improves_point_env():
     assert logs[-1]["iteration"] == 40 and logs[-1]["env_steps"] == 40 * 64 * 16
     assert logs[-1]["episode_length"] <= 20 and logs[-1]["episodes"] > 0
     assert "episode/distance" in logs[-1]
+
+
+def test_live_unit_shares_are_the_relu_units_that_pass_a_gradient():
+    first = nn.Linear(2, 4)
+    second = nn.Linear(4, 2)
+    with torch.no_grad():
+        # On the inputs below: units 0 and 1 of the first layer are positive on some row, 2 and 3 on none;
+        # unit 0 of the second layer on both rows, unit 1 on none.
+        first.weight.copy_(torch.tensor([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, 0.0]]))
+        first.bias.copy_(torch.tensor([0.0, 0.0, 0.0, -1.0]))
+        second.weight.copy_(torch.tensor([[1.0, 1.0, 0.0, 0.0], [-1.0, -1.0, 0.0, 0.0]]))
+        second.bias.zero_()
+    x = torch.tensor([[1.0, 1.0], [2.0, 0.0]])
+    mlp = nn.Sequential(first, nn.ReLU(), second, nn.ReLU(), nn.Linear(2, 1))
+    torch.testing.assert_close(live_unit_shares(mlp, x), torch.tensor([0.5, 0.5]))
+    # Against autograd: a unit counted dead gets no gradient into its weights from any row.
+    mlp(x).sum().backward()
+    assert (first.weight.grad[2:] == 0).all() and (second.weight.grad[1] == 0).all()
+    assert (first.weight.grad[:2] != 0).any() and (second.weight.grad[0] != 0).any()
+    # A whole layer dead: the output is the same for every input and nothing below it learns.
+    with torch.no_grad():
+        second.bias.fill_(-100.0)
+    first.weight.grad = None
+    out = mlp(torch.randn(64, 2))
+    out.sum().backward()
+    torch.testing.assert_close(live_unit_shares(mlp, x), torch.tensor([0.5, 0.0]))
+    assert torch.allclose(out, out[0]) and (first.weight.grad == 0).all()
+    # Activations without a flat side never die.
+    smooth = nn.Sequential(first, nn.ELU(), second, nn.Tanh(), nn.Linear(2, 1))
+    torch.testing.assert_close(live_unit_shares(smooth, x), torch.ones(2))
+
+
+def test_training_stops_at_a_dead_policy_before_its_checkpoint(tmp_path):
+    trainer = Trainer(PointEnv(), TOY_CONFIG)
+    log_path, ckpt = tmp_path / "log.csv", tmp_path / "model_{iteration:04d}.pt"
+    (log,) = trainer.learn(1, log_path=log_path, checkpoint_path=ckpt, checkpoint_every=1, progress=False)
+    assert 0.0 < log["actor/live_units"] <= 1.0 and 0.0 < log["critic/live_units"] <= 1.0
+    # Every unit of the policy's last hidden layer below zero on every state: the kind of state a too large
+    # step leaves. The next iteration is logged, then training stops without writing its checkpoint.
+    with torch.no_grad():
+        trainer.actor_critic.actor[-3].bias.fill_(-1e3)
+    with pytest.raises(DeadNetworkError, match="iteration 2: .* the actor MLP has no live unit"):
+        trainer.learn(3, log_path=log_path, checkpoint_path=ckpt, checkpoint_every=1, progress=False)
+    with log_path.open(newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert [int(r["iteration"]) for r in rows] == [1, 2] and float(rows[1]["actor/live_units"]) == 0.0
+    assert sorted(p.name for p in tmp_path.glob("model_*.pt")) == ["model_0001.pt"]
 
 
 # ----------------------------------------------------------------------------------------------------------

@@ -49,6 +49,7 @@ __all__ = [
     "ActorCritic",
     "ActorCriticConfig",
     "CsvLogger",
+    "DeadNetworkError",
     "EmpiricalNormalization",
     "Minibatch",
     "PPO",
@@ -63,11 +64,20 @@ __all__ = [
     "gaussian_kl",
     "gaussian_log_prob",
     "get_rng_state",
+    "live_unit_shares",
     "seed_everything",
     "set_rng_state",
 ]
 
 _LOG_2PI = math.log(2.0 * math.pi)
+
+LIVE_UNIT_SAMPLES = 8192
+"""Rollout samples (evenly spaced) on which :meth:`PPO.update` counts the networks' live units."""
+
+
+class DeadNetworkError(RuntimeError):
+    """A hidden layer of the policy or value MLP has no live unit (:func:`live_unit_shares`): its output no longer
+    depends on the observation and no gradient can revive it, so further training only moves the output bias."""
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -393,6 +403,23 @@ def _mlp(num_in: int, hidden: Sequence[int], num_out: int, activation: str) -> n
     return nn.Sequential(*layers)
 
 
+def live_unit_shares(mlp: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
+    """Per hidden layer of ``mlp`` (an :func:`_mlp`), the share of its units that pass a gradient on at least
+    one row of its input ``x`` (N, in). A ReLU unit whose input is <= 0 on every row passes none: it is dead,
+    and once every unit of a layer is, the output no longer depends on ``x`` and no gradient reaches the
+    layers below it (they stay as they are). The other activations pass one everywhere (share 1).
+    Shape: (hidden layers,)."""
+    shares = []
+    with torch.no_grad():
+        for layer in mlp:
+            x = layer(x)
+            if isinstance(layer, nn.ReLU):
+                shares.append((x > 0).any(0).float().mean())
+            elif not isinstance(layer, nn.Linear):
+                shares.append(torch.ones((), device=x.device))
+    return torch.stack(shares) if shares else torch.ones(0, device=x.device)
+
+
 class ActorCritic(nn.Module):
     """Gaussian policy N(mu(o), diag(sigma^2)) and value V(o), two separate MLPs on normalized observations.
 
@@ -464,6 +491,12 @@ class ActorCritic(nn.Module):
     def value(self, obs: torch.Tensor) -> torch.Tensor:
         """State value V(obs). Shape: (N,)."""
         return self.critic(self.obs_normalizer(obs)).squeeze(-1)
+
+    def live_units(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """:func:`live_unit_shares` of the policy-mean and the value MLP on raw observations (N, num_obs):
+        per hidden layer, the share of units that pass a gradient on some row. Shapes: (hidden layers,) each."""
+        x = self.obs_normalizer(obs)
+        return live_unit_shares(self.actor, x), live_unit_shares(self.critic, x)
 
     def update_normalization(self, obs: torch.Tensor) -> None:
         """Merge raw observations (..., num_obs) into the running statistics (no-op without normalization)."""
@@ -750,7 +783,10 @@ class PPO:
             Means over the minibatches of ``loss/surrogate``, ``loss/value``, ``loss/entropy`` (the mean
             entropy), ``kl`` (KL(old || new) before each step), ``clip_fraction`` (share of samples with
             ``|r - 1| > clip``), ``loss/mirror`` when the mirror loss is on, the final ``learning_rate`` and
-            ``value/explained_variance`` of the rollout's own value predictions (:meth:`explained_variance`).
+            ``value/explained_variance`` of the rollout's own value predictions (:meth:`explained_variance`), and
+            ``actor/live_units`` / ``critic/live_units``: after the steps, the least share of a hidden layer's
+            units live on the rollout's observations (:meth:`ActorCritic.live_units`, on
+            :data:`LIVE_UNIT_SAMPLES` of them).
         """
         if not storage.returns_ready:
             raise RuntimeError("PPO.update needs a full rollout with returns: call storage.compute_returns() first")
@@ -798,9 +834,14 @@ class PPO:
             self.optimizer.step()
             sums += torch.stack(logged)
             count += 1
-        *means, explained = torch.cat([sums / max(count, 1), explained[None]]).tolist()  # one host sync per update
+        observations = storage.observations.flatten(0, 1)
+        actor_live, critic_live = ac.live_units(observations[::max(1, len(observations) // LIVE_UNIT_SAMPLES)])
+        *means, explained, actor_live, critic_live = torch.cat(
+            [sums / max(count, 1), explained[None], actor_live.min()[None], critic_live.min()[None]]
+        ).tolist()  # one host sync per update
         keys = ("loss/surrogate", "loss/value", "loss/entropy", "kl", "clip_fraction", "loss/mirror")
-        return {**dict(zip(keys, means)), "learning_rate": self.learning_rate, "value/explained_variance": explained}
+        return {**dict(zip(keys, means)), "learning_rate": self.learning_rate, "value/explained_variance": explained,
+                "actor/live_units": actor_live, "critic/live_units": critic_live}
 
     def state_dict(self) -> dict[str, Any]:
         """Optimizer state and the current learning rate."""
@@ -1113,6 +1154,11 @@ class Trainer:
             (cumulative training time), ``fps`` (env steps per second of this iteration), ``collect_s``,
             ``update_s``, the :meth:`collect` statistics, the :meth:`PPO.update` losses, ``action_std``
             (mean policy std), plus whatever callbacks add.
+
+        Raises:
+            DeadNetworkError: after logging the first iteration whose update left a hidden layer of either
+                network with no live unit (``actor/live_units`` or ``critic/live_units`` 0), before that
+                iteration's checkpoint: such a network cannot learn again, so the time would be lost.
         """
         logger = CsvLogger(log_path) if log_path is not None else None
         bar = None
@@ -1149,6 +1195,16 @@ class Trainer:
                 if logger is not None:
                     logger.write(log)
                 logs.append(log)
+                # Before the checkpoint, so the last one written still holds live networks to go back to.
+                dead = [name for name in ("actor", "critic") if log[f"{name}/live_units"] == 0.0]
+                if dead:
+                    raise DeadNetworkError(
+                        f"iteration {self.iteration}: a hidden layer of the {' and the '.join(dead)} MLP has no live "
+                        f"unit on this rollout's observations ({', '.join(f'{n}/live_units' for n in dead)} = 0 in "
+                        f"the log): its output is the same for every state and no gradient reaches the weights "
+                        f"below it. A learning-rate step too large kills ReLU units; go back to an earlier "
+                        f"checkpoint (the last one was written before this iteration) with a lower learning rate "
+                        f"or learning_rate_max")
                 if checkpoint_path is not None and checkpoint_every and self.iteration % checkpoint_every == 0:
                     self.save(self._format_path(checkpoint_path))
                     saved_at = self.iteration
