@@ -173,6 +173,10 @@ def main(argv=None):
     parser.add_argument("--learning-rate", type=float, default=3e-4, help="PPO's initial Adam learning rate")
     parser.add_argument("--desired-kl", type=float, default=0.01,
                         help="KL target of the adaptive learning rate (rsl_rl's schedule); 0 keeps it fixed")
+    parser.add_argument("--learning-rate-max", type=float, default=1e-3,
+                        help="cap of the adaptive learning rate (rsl_rl's is 1e-2, which killed every unit of a "
+                             "fresh policy's last hidden layer within 2 iterations at 4,096 agents: "
+                             "reports/policy_training.md, Session 36)")
     parser.add_argument("--mirror-loss", type=float, default=0.0,
                         help="weight of PPO's mirror-symmetry loss (PPOConfig.mirror_loss_coef; 0: off, Yu et al. 4)")
     parser.add_argument("--init-log-std", type=float, default=0.0,
@@ -195,6 +199,9 @@ def main(argv=None):
         parser.error(f"--curriculum-gate must be >= 0 (falls per agent and second; 0: ungated), got {args.curriculum_gate}")
     if not 0.0 <= args.assistance <= 1.0:
         parser.error(f"--assistance must be in [0, 1], got {args.assistance}")
+    if args.desired_kl and not 0.0 < args.learning_rate <= args.learning_rate_max:
+        parser.error(f"--learning-rate {args.learning_rate:g} must be in (0, --learning-rate-max "
+                     f"{args.learning_rate_max:g}] (the adaptive schedule's range)")
     if args.init_muscles_only and not args.init_from:
         parser.error("--init-muscles-only needs --init-from")
     os.makedirs(args.run, exist_ok=True)
@@ -238,12 +245,12 @@ def main(argv=None):
     config = TrainerConfig.from_dict({
         "steps_per_env": args.steps_per_env, "policy": {"init_log_std": args.init_log_std},
         "algorithm": {"learning_rate": args.learning_rate, "desired_kl": args.desired_kl or None,
-                      "mirror_loss_coef": args.mirror_loss}})
+                      "learning_rate_max": args.learning_rate_max, "mirror_loss_coef": args.mirror_loss}})
     if resumed is not None:
         # Checkpoints from before an option existed ran with its default.
         saved = {**dataclasses.asdict(PPOConfig()), **resumed["config"]["algorithm"]}
         _check_same("PPO options", saved, config.to_dict()["algorithm"],
-                    "pass the same --learning-rate / --desired-kl / --mirror-loss")
+                    "pass the same --learning-rate / --desired-kl / --learning-rate-max / --mirror-loss")
         _check_same("rollout length", {"steps_per_env": resumed["config"]["steps_per_env"]},
                     {"steps_per_env": args.steps_per_env}, "pass the same --steps-per-env")
     muscle_update = _MuscleUpdate(muscle_trainer, generator, args.freeze_muscles)

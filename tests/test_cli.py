@@ -329,6 +329,14 @@ def test_env_options_parse_booleans_and_policies_from_before_the_per_agent_curri
     assert module.env_config_from([], {"alive_reward": 0.2}).curriculum_per_agent is True
 
 
+def test_train_policy_refuses_a_learning_rate_above_the_schedules_cap(tmp_path, capsys):
+    module = load_script("train_policy")
+    with pytest.raises(SystemExit):
+        module.main(["--run", str(tmp_path / "run"), "--learning-rate", "3e-3", "--learning-rate-max", "1e-3"])
+    assert "--learning-rate 0.003 must be in (0, --learning-rate-max 0.001]" in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()
+
+
 def test_a_run_names_the_options_it_took_from_its_init_file():
     module = load_script("train_policy")
     inherited = module.env_config_from(["pose_weight=2"], {"reference_holding_ratio": 0.5})
