@@ -337,6 +337,22 @@ def test_train_policy_refuses_a_learning_rate_above_the_schedules_cap(tmp_path, 
     assert not (tmp_path / "run").exists()
 
 
+def test_probe_first_update_runs_each_schedule_from_the_same_weights(tmp_path):
+    module = load_script("probe_first_update")
+    out = tmp_path / "probe.json"
+    module.main(["--device", "cpu", "--envs", "4", "--steps-per-env", "8", "--out", str(out)])
+    report = json.loads(out.read_text())
+    assert report["samples"] == 32 and list(report["schedules"]) == list(module.SCHEDULES)
+    runs = report["schedules"]
+    # The fixed rates stay put, the adaptive ones within their caps; from one start, a step 33 times larger
+    # moves the policy further.
+    assert runs["fixed 3e-4"]["learning_rate_at_end"] == 3e-4 and runs["fixed 1e-2"]["learning_rate_at_end"] == 1e-2
+    assert runs["adaptive, cap 1e-3"]["learning_rate_at_end"] <= 1e-3
+    assert runs["fixed 1e-2"]["kl"] > runs["fixed 3e-4"]["kl"]
+    for shares in (report["before"], *runs.values()):
+        assert len(shares["actor_live_units"]) == 3 and all(0.0 <= x <= 1.0 for x in shares["actor_live_units"])
+
+
 def test_a_run_names_the_options_it_took_from_its_init_file():
     module = load_script("train_policy")
     inherited = module.env_config_from(["pose_weight=2"], {"reference_holding_ratio": 0.5})
