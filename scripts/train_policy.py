@@ -177,6 +177,10 @@ def main(argv=None):
                         help="cap of the adaptive learning rate (rsl_rl's is 1e-2, which killed every unit of a "
                              "fresh policy's last hidden layer within 2 iterations at 4,096 agents: "
                              "reports/policy_training.md, Session 36)")
+    parser.add_argument("--recycle-dead-units-every", type=int, default=0, metavar="K",
+                        help="every K iterations give the networks' dead ReLU units fresh weights (ReDo; "
+                             "TrainerConfig.recycle_dead_units_every); 0: never, and a network with a dead layer "
+                             "stops the run")
     parser.add_argument("--mirror-loss", type=float, default=0.0,
                         help="weight of PPO's mirror-symmetry loss (PPOConfig.mirror_loss_coef; 0: off, Yu et al. 4)")
     parser.add_argument("--init-log-std", type=float, default=0.0,
@@ -202,6 +206,8 @@ def main(argv=None):
     if args.desired_kl and not 0.0 < args.learning_rate <= args.learning_rate_max:
         parser.error(f"--learning-rate {args.learning_rate:g} must be in (0, --learning-rate-max "
                      f"{args.learning_rate_max:g}] (the adaptive schedule's range)")
+    if args.recycle_dead_units_every < 0:
+        parser.error(f"--recycle-dead-units-every must be >= 0 (0: never), got {args.recycle_dead_units_every}")
     if args.init_muscles_only and not args.init_from:
         parser.error("--init-muscles-only needs --init-from")
     os.makedirs(args.run, exist_ok=True)
@@ -243,7 +249,8 @@ def main(argv=None):
                                         progress=not args.no_progress)
         print(f"muscle network warm start: torque error {log['muscle_torque_rms_Nm']:.1f} N m RMS", flush=True)
     config = TrainerConfig.from_dict({
-        "steps_per_env": args.steps_per_env, "policy": {"init_log_std": args.init_log_std},
+        "steps_per_env": args.steps_per_env, "recycle_dead_units_every": args.recycle_dead_units_every,
+        "policy": {"init_log_std": args.init_log_std},
         "algorithm": {"learning_rate": args.learning_rate, "desired_kl": args.desired_kl or None,
                       "learning_rate_max": args.learning_rate_max, "mirror_loss_coef": args.mirror_loss}})
     if resumed is not None:

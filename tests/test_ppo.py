@@ -29,6 +29,7 @@ from gaitwarp.learn.ppo import (
     gaussian_kl,
     gaussian_log_prob,
     live_unit_shares,
+    recycle_dead_units,
 )
 
 from .conftest import load_script
@@ -404,6 +405,47 @@ def test_live_unit_shares_are_the_relu_units_that_pass_a_gradient():
     # Activations without a flat side never die.
     smooth = nn.Sequential(first, nn.ELU(), second, nn.Tanh(), nn.Linear(2, 1))
     torch.testing.assert_close(live_unit_shares(smooth, x), torch.ones(2))
+
+
+def test_recycled_units_leave_the_output_unchanged_and_learn_again():
+    torch.manual_seed(0)
+    ac = ActorCritic(6, 2, ActorCriticConfig(actor_hidden=(16, 16), critic_hidden=(16, 16)))
+    obs = torch.randn(256, 6)
+    optimizer = torch.optim.Adam(ac.parameters(), lr=1e-3)
+    ac.act_inference(obs).square().sum().backward()
+    optimizer.step()
+    with torch.no_grad():
+        ac.actor[2].bias[:12] = -1e3  # 12 of the second layer's 16 units dead on every input
+        ac.critic[0].bias[:] = -1e3  # the value's whole first layer: its output a constant
+    before_mean, before_value = ac.act_inference(obs), ac.value(obs)
+    untouched = optimizer.state[ac.actor[2].weight]["exp_avg"][12:].clone()
+    recycled = ac.recycle_dead_units(obs, optimizer)
+    assert recycled["actor"][1] == 12 and recycled["critic"][0] == 16
+    torch.testing.assert_close(ac.act_inference(obs), before_mean, rtol=0, atol=1e-6)
+    torch.testing.assert_close(ac.value(obs), before_value, rtol=0, atol=1e-6)
+    actor_live, critic_live = ac.live_units(obs)
+    assert actor_live[1] >= 0.9 and critic_live[0] >= 0.9
+    # Their moments start afresh (the others keep theirs), and gradients reach them again: first their outgoing
+    # weights (their incoming ones follow once those are no longer 0).
+    state = optimizer.state[ac.actor[2].weight]
+    assert (state["exp_avg"][:12] == 0).all() and (state["exp_avg_sq"][:12] == 0).all()
+    torch.testing.assert_close(state["exp_avg"][12:], untouched)
+    optimizer.zero_grad()
+    (ac.act_inference(obs).square().sum() + ac.value(obs).square().sum()).backward()
+    assert (ac.actor[4].weight.grad[:, :12] != 0).any() and (ac.critic[2].weight.grad != 0).any()
+    # A network without dead units is left as it is.
+    assert recycle_dead_units(ac.actor, ac.obs_normalizer(obs)) == [0, 0]
+
+
+def test_training_recycles_a_dead_policy_instead_of_stopping(tmp_path):
+    config = {**TOY_CONFIG, "recycle_dead_units_every": 1}
+    trainer = Trainer(PointEnv(), config)
+    trainer.learn(1, progress=False)
+    with torch.no_grad():
+        trainer.actor_critic.actor[-3].bias.fill_(-1e3)
+    logs = trainer.learn(2, progress=False)
+    assert logs[0]["actor/live_units"] == 0.0 and logs[0]["actor/recycled_units"] == 32
+    assert logs[1]["actor/live_units"] > 0.5 and logs[1]["actor/recycled_units"] < 32
 
 
 def test_training_stops_at_a_dead_policy_before_its_checkpoint(tmp_path):

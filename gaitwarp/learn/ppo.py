@@ -65,6 +65,7 @@ __all__ = [
     "gaussian_log_prob",
     "get_rng_state",
     "live_unit_shares",
+    "recycle_dead_units",
     "seed_everything",
     "set_rng_state",
 ]
@@ -258,6 +259,10 @@ class TrainerConfig:
     """Policy/value network options."""
     algorithm: PPOConfig = dataclasses.field(default_factory=PPOConfig)
     """PPO options."""
+    recycle_dead_units_every: int = 0
+    """Iterations between recyclings of the networks' dead units (:func:`recycle_dead_units`, after the update, on
+    the rollout's observations); 0: never, and a network with a dead layer stops the training
+    (:class:`DeadNetworkError`) instead."""
     check_nan: bool = False
     """Check every env step for non-finite observations/rewards and raise naming the envs (syncs the
     device each step: for debugging)."""
@@ -420,6 +425,35 @@ def live_unit_shares(mlp: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
     return torch.stack(shares) if shares else torch.ones(0, device=x.device)
 
 
+def recycle_dead_units(mlp: nn.Sequential, x: torch.Tensor,
+                       optimizer: torch.optim.Optimizer | None = None) -> list[int]:
+    """ReDo (Sokar et al. 2023, https://arxiv.org/abs/2302.12902) for ReLU units: every hidden unit of ``mlp`` (an
+    :func:`_mlp`) dead on its input ``x`` (N, in) (:func:`live_unit_shares`) gets fresh incoming weights and bias
+    (``nn.Linear``'s initialization) and zero outgoing weights, and ``optimizer``'s Adam moments of those entries
+    are zeroed. The output on ``x`` stays as it was (a dead unit gave 0 there, and a recycled one is multiplied by
+    0), while gradients reach the recycled units again through their outgoing weights. Returns how many units
+    were recycled per hidden layer."""
+    linears = [layer for layer in mlp if isinstance(layer, nn.Linear)]
+    dead = []
+    with torch.no_grad():
+        for layer in mlp:
+            x = layer(x)
+            if not isinstance(layer, nn.Linear):
+                dead.append(~(x > 0).any(0) if isinstance(layer, nn.ReLU) else torch.zeros_like(x[0], dtype=torch.bool))
+        for mask, incoming, outgoing in zip(dead, linears[:-1], linears[1:]):
+            fresh = nn.Linear(incoming.in_features, incoming.out_features, device=incoming.weight.device)
+            incoming.weight[mask] = fresh.weight[mask].to(incoming.weight.dtype)
+            incoming.bias[mask] = fresh.bias[mask].to(incoming.bias.dtype)
+            outgoing.weight[:, mask] = 0.0
+            entries = ((incoming.weight, mask), (incoming.bias, mask), (outgoing.weight, (slice(None), mask)))
+            for param, index in entries:
+                state = optimizer.state.get(param, {}) if optimizer is not None else {}
+                for moment in ("exp_avg", "exp_avg_sq"):
+                    if moment in state:
+                        state[moment][index] = 0.0
+    return torch.stack([mask.sum() for mask in dead]).tolist() if dead else []
+
+
 class ActorCritic(nn.Module):
     """Gaussian policy N(mu(o), diag(sigma^2)) and value V(o), two separate MLPs on normalized observations.
 
@@ -497,6 +531,13 @@ class ActorCritic(nn.Module):
         per hidden layer, the share of units that pass a gradient on some row. Shapes: (hidden layers,) each."""
         x = self.obs_normalizer(obs)
         return live_unit_shares(self.actor, x), live_unit_shares(self.critic, x)
+
+    def recycle_dead_units(self, obs: torch.Tensor,
+                           optimizer: torch.optim.Optimizer | None = None) -> dict[str, list[int]]:
+        """:func:`recycle_dead_units` of both MLPs on raw observations (N, num_obs); the units recycled per hidden
+        layer, under ``actor`` and ``critic``. Their outputs on ``obs`` do not change."""
+        x = self.obs_normalizer(obs)
+        return {name: recycle_dead_units(getattr(self, name), x, optimizer) for name in ("actor", "critic")}
 
     def update_normalization(self, obs: torch.Tensor) -> None:
         """Merge raw observations (..., num_obs) into the running statistics (no-op without normalization)."""
@@ -1002,6 +1043,8 @@ class Trainer:
             cfg = TrainerConfig.from_dict(cfg)
         if cfg.steps_per_env < 1:
             raise ValueError(f"steps_per_env must be >= 1, got {cfg.steps_per_env}")
+        if cfg.recycle_dead_units_every < 0:
+            raise ValueError(f"recycle_dead_units_every must be >= 0 (0: never), got {cfg.recycle_dead_units_every}")
         self.cfg = cfg
         self.seed = seed
         seed_everything(seed)
@@ -1119,9 +1162,18 @@ class Trainer:
         """PPO update on the collected rollout, then merge its observations into the normalizer.
 
         The normalizer changes only here, after the update, so the log-probabilities of the rollout and
-        their re-evaluation in the update see the same normalization (the first ratio is exactly 1).
+        their re-evaluation in the update see the same normalization (the first ratio is exactly 1). Every
+        ``recycle_dead_units_every`` iterations the dead units are recycled first (``actor/recycled_units``,
+        ``critic/recycled_units`` in the losses).
         """
         losses = self.ppo.update(self.storage)
+        every = self.cfg.recycle_dead_units_every
+        if every and (self.iteration + 1) % every == 0:
+            # Before the normalizer moves: the units dead under the normalization this update saw.
+            observations = self.storage.observations.flatten(0, 1)
+            recycled = self.actor_critic.recycle_dead_units(
+                observations[::max(1, len(observations) // LIVE_UNIT_SAMPLES)], self.ppo.optimizer)
+            losses.update({f"{name}/recycled_units": sum(counts) for name, counts in recycled.items()})
         self.actor_critic.update_normalization(self.storage.observations)
         return losses
 
@@ -1156,9 +1208,10 @@ class Trainer:
             (mean policy std), plus whatever callbacks add.
 
         Raises:
-            DeadNetworkError: after logging the first iteration whose update left a hidden layer of either
-                network with no live unit (``actor/live_units`` or ``critic/live_units`` 0), before that
-                iteration's checkpoint: such a network cannot learn again, so the time would be lost.
+            DeadNetworkError: without ``recycle_dead_units_every``, after logging the first iteration whose
+                update left a hidden layer of either network with no live unit (``actor/live_units`` or
+                ``critic/live_units`` 0), before that iteration's checkpoint: such a network cannot learn
+                again, so the time would be lost.
         """
         logger = CsvLogger(log_path) if log_path is not None else None
         bar = None
@@ -1197,14 +1250,14 @@ class Trainer:
                 logs.append(log)
                 # Before the checkpoint, so the last one written still holds live networks to go back to.
                 dead = [name for name in ("actor", "critic") if log[f"{name}/live_units"] == 0.0]
-                if dead:
+                if dead and not self.cfg.recycle_dead_units_every:
                     raise DeadNetworkError(
                         f"iteration {self.iteration}: a hidden layer of the {' and the '.join(dead)} MLP has no live "
                         f"unit on this rollout's observations ({', '.join(f'{n}/live_units' for n in dead)} = 0 in "
                         f"the log): its output is the same for every state and no gradient reaches the weights "
                         f"below it. A learning-rate step too large kills ReLU units; go back to an earlier "
                         f"checkpoint (the last one was written before this iteration) with a lower learning rate "
-                        f"or learning_rate_max")
+                        f"or learning_rate_max, or recycle dead units (TrainerConfig.recycle_dead_units_every)")
                 if checkpoint_path is not None and checkpoint_every and self.iteration % checkpoint_every == 0:
                     self.save(self._format_path(checkpoint_path))
                     saved_at = self.iteration
