@@ -28,7 +28,10 @@ residuals with that :class:`GaitEnvConfig` option instead of the policy's own (e
 PD tracking on that cycle too); the replay of the training's episodes keeps the policy's own. For the healthy
 bodies it splits the right ankle's PD target into the reference cycle's angle, the policy's residual and the
 balance feedback, with the ankle's own angle, by tenths of the cycle from the right heel strike
-(``right_ankle_deg_by_cycle_tenth``, clinical dorsiflexion). Prints one JSON object.
+(``right_ankle_deg_by_cycle_tenth``, clinical dorsiflexion). It also counts, per hidden layer of the policy's
+and the value's MLP, the share of units live on the healthy bodies' start observations (``policy_live_units``,
+:meth:`ActorCritic.live_units`): a layer at 0 leaves actions that do not depend on the state (Session 36 of
+reports/policy_training.md). Prints one JSON object.
 """
 
 from __future__ import annotations
@@ -227,6 +230,9 @@ def main(argv=None):
             report["max_mean_abs_action"] = float(magnitude.max())
             report["mean_abs_residual_rad"] = float(magnitude.mean()) * env.config.residual_scale
             report["right_ankle_deg_by_cycle_tenth"] = ankle
+            actor, critic = policy.live_units(env.reset())
+            report["policy_live_units"] = {"actor": [round(x, 3) for x in actor.tolist()],
+                                           "critic": [round(x, 3) for x in critic.tolist()]}
     report["balance_feedback"] = env.config.balance_feedback
     report["stance_ankle_feedback"] = env.config.stance_ankle_feedback
     report["reference_sagittal"] = env.config.reference_sagittal

@@ -230,6 +230,10 @@ def test_diagnose_policy_compares_the_shipped_policy_with_zero_residuals(capsys)
                 *(f"{name}_falls" for name in full_range)]:
         assert set(report[key]) == {"forward", "backward", "sideways", "upright"} and sum(report[key].values()) == 2
     assert report["mean_abs_action"] > 0.0
+    # The shipped policy's layers all have live units (run f's and g's last one had none).
+    live = report["policy_live_units"]
+    assert len(live["actor"]) == len(live["critic"]) == 3
+    assert all(0.0 < x <= 1.0 for x in live["actor"] + live["critic"])
     for name in ["policy", "trained_anatomies", *full_range]:
         assert 0.0 <= report[f"{name}_residuals_at_clip_share"] <= 1.0
         top = report[f"{name}_residuals_at_clip_top_dofs"]  # the largest shares first, the mean at most the top
