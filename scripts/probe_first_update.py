@@ -8,7 +8,8 @@ and runs the first update on it from the same initial weights once per schedule:
 (KL target 0.01, x1.5 per minibatch below half of it) capped at 1e-2 and at 1e-3, and fixed rates of 3e-4 and
 1e-2. For each it reports the learning rate the update ended at, the mean KL before its steps, and per hidden
 layer the share of the policy's and the value's ReLU units still live on the rollout's observations
-(:meth:`ActorCritic.live_units`). The KL does not see units die: the policy's last layer starts at 0.01 of
+(:meth:`ActorCritic.live_units`): as the update saw them (the first update's normalizer holds no statistics
+yet) and, ``*_normalized``, once the normalizer has taken in the rollout, as the next iteration sees them. The KL does not see units die: the policy's last layer starts at 0.01 of
 its usual scale and the actions' std at 1, so the mean action hardly moves while the hidden layers change
 (reports/policy_training.md, Session 36). Prints and writes one JSON object.
 """
@@ -81,17 +82,20 @@ def main(argv=None):
     observations = trainer.storage.observations.flatten(0, 1)
     initial = {k: v.clone() for k, v in trainer.actor_critic.state_dict().items()}
 
-    def live() -> dict[str, list[float]]:
+    def live(suffix: str = "") -> dict[str, list[float]]:
         actor, critic = trainer.actor_critic.live_units(observations)
-        return {"actor_live_units": [round(x, 3) for x in actor.tolist()],
-                "critic_live_units": [round(x, 3) for x in critic.tolist()]}
+        return {f"actor_live_units{suffix}": [round(x, 3) for x in actor.tolist()],
+                f"critic_live_units{suffix}": [round(x, 3) for x in critic.tolist()]}
 
     report = {"envs": args.envs, "samples": len(observations), "device": str(torch_device),
               "env_options": options, "before": live(), "schedules": {}}
     for name, algorithm in SCHEDULES.items():
         trainer.actor_critic.load_state_dict(initial)
         losses = PPO(trainer.actor_critic, dataclasses.replace(base.algorithm, **algorithm)).update(trainer.storage)
-        report["schedules"][name] = {"learning_rate_at_end": losses["learning_rate"], "kl": losses["kl"], **live()}
+        after = {"learning_rate_at_end": losses["learning_rate"], "kl": losses["kl"], **live()}
+        # As the next iteration sees them: the normalizer takes in the rollout after the update.
+        trainer.actor_critic.update_normalization(observations)
+        report["schedules"][name] = {**after, **live("_normalized")}
     text = json.dumps(report, indent=1)
     print(text)
     if args.out:

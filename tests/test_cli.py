@@ -355,6 +355,8 @@ def test_probe_first_update_runs_each_schedule_from_the_same_weights(tmp_path):
     assert runs["fixed 1e-2"]["kl"] > runs["fixed 3e-4"]["kl"]
     for shares in (report["before"], *runs.values()):
         assert len(shares["actor_live_units"]) == 3 and all(0.0 <= x <= 1.0 for x in shares["actor_live_units"])
+    assert all(len(run["actor_live_units_normalized"]) == len(run["critic_live_units_normalized"]) == 3
+               for run in runs.values())
 
 
 def test_a_run_names_the_options_it_took_from_its_init_file():
