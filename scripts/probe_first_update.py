@@ -9,9 +9,10 @@ and runs the first update on it from the same initial weights once per schedule:
 1e-2. For each it reports the learning rate the update ended at, the mean KL before its steps, and per hidden
 layer the share of the policy's and the value's ReLU units still live on the rollout's observations
 (:meth:`ActorCritic.live_units`): as the update saw them (the first update's normalizer holds no statistics
-yet) and, ``*_normalized``, once the normalizer has taken in the rollout, as the next iteration sees them. The KL does not see units die: the policy's last layer starts at 0.01 of
-its usual scale and the actions' std at 1, so the mean action hardly moves while the hidden layers change
-(reports/policy_training.md, Session 36). Prints and writes one JSON object.
+yet) and, ``*_normalized``, once the normalizer has taken in the rollout, as the next iteration sees them. The
+KL does not see units die: the policy's last layer starts at 0.01 of its usual scale and the actions' std at 1,
+so the mean action hardly moves while the hidden layers change (reports/policy_training.md, Session 36). Prints
+and writes one JSON object.
 """
 
 from __future__ import annotations
