@@ -71,8 +71,7 @@ def main(argv=None):
                                         spec.muscle_count)
     network.load_state_dict(load_muscle_network(init, torch_device).state_dict())
     network.to(torch_device)
-    known = {f.name for f in dataclasses.fields(GaitEnvConfig)}
-    options = {**{k: v for k, v in init["env_config"].items() if k in known}, **env_options_from(args.env)}
+    options = {**init["env_config"], **env_options_from(args.env)}  # as train_policy.py takes them
     env = GaitEnv(spec, args.envs, ReferenceMotion.from_bvh(spec), network,
                   ConditionSampler(layout, device=torch_device), device=args.device, config=GaitEnvConfig(**options),
                   seed=args.seed, curriculum_level=0.0)

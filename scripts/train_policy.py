@@ -174,9 +174,9 @@ def main(argv=None):
     parser.add_argument("--desired-kl", type=float, default=0.01,
                         help="KL target of the adaptive learning rate (rsl_rl's schedule); 0 keeps it fixed")
     parser.add_argument("--learning-rate-max", type=float, default=1e-3,
-                        help="cap of the adaptive learning rate (rsl_rl's is 1e-2, which killed every unit of a "
-                             "fresh policy's last hidden layer within 2 iterations at 4,096 agents: "
-                             "reports/policy_training.md, Session 36)")
+                        help="cap of the adaptive learning rate (rsl_rl's is 1e-2: a fresh policy's rate reached "
+                             "it within its first iteration at 4,096 agents, and runs f and g ended with no live "
+                             "unit in the policy's last hidden layer; reports/policy_training.md, Session 36)")
     parser.add_argument("--recycle-dead-units-every", type=int, default=0, metavar="K",
                         help="every K iterations give the networks' dead ReLU units fresh weights (ReDo; "
                              "TrainerConfig.recycle_dead_units_every); 0: never, and a network with a dead layer "

@@ -408,21 +408,27 @@ def _mlp(num_in: int, hidden: Sequence[int], num_out: int, activation: str) -> n
     return nn.Sequential(*layers)
 
 
+def _dead_units(mlp: nn.Sequential, x: torch.Tensor) -> list[torch.Tensor]:
+    """Per hidden layer of ``mlp`` (an :func:`_mlp`), which units pass no gradient on any row of its input ``x``
+    (N, in), [units] bool each: ReLU units whose input is <= 0 on every row (the other activations pass one
+    everywhere)."""
+    dead = []
+    with torch.no_grad():
+        for layer in mlp:
+            x = layer(x)
+            if not isinstance(layer, nn.Linear):
+                dead.append(~(x > 0).any(0) if isinstance(layer, nn.ReLU) else torch.zeros_like(x[0], dtype=torch.bool))
+    return dead
+
+
 def live_unit_shares(mlp: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
     """Per hidden layer of ``mlp`` (an :func:`_mlp`), the share of its units that pass a gradient on at least
     one row of its input ``x`` (N, in). A ReLU unit whose input is <= 0 on every row passes none: it is dead,
     and once every unit of a layer is, the output no longer depends on ``x`` and no gradient reaches the
     layers below it (they stay as they are). The other activations pass one everywhere (share 1).
     Shape: (hidden layers,)."""
-    shares = []
-    with torch.no_grad():
-        for layer in mlp:
-            x = layer(x)
-            if isinstance(layer, nn.ReLU):
-                shares.append((x > 0).any(0).float().mean())
-            elif not isinstance(layer, nn.Linear):
-                shares.append(torch.ones((), device=x.device))
-    return torch.stack(shares) if shares else torch.ones(0, device=x.device)
+    dead = _dead_units(mlp, x)
+    return torch.stack([1.0 - mask.float().mean() for mask in dead]) if dead else torch.ones(0, device=x.device)
 
 
 def recycle_dead_units(mlp: nn.Sequential, x: torch.Tensor,
@@ -434,12 +440,8 @@ def recycle_dead_units(mlp: nn.Sequential, x: torch.Tensor,
     0), while gradients reach the recycled units again through their outgoing weights. Returns how many units
     were recycled per hidden layer."""
     linears = [layer for layer in mlp if isinstance(layer, nn.Linear)]
-    dead = []
+    dead = _dead_units(mlp, x)
     with torch.no_grad():
-        for layer in mlp:
-            x = layer(x)
-            if not isinstance(layer, nn.Linear):
-                dead.append(~(x > 0).any(0) if isinstance(layer, nn.ReLU) else torch.zeros_like(x[0], dtype=torch.bool))
         for mask, incoming, outgoing in zip(dead, linears[:-1], linears[1:]):
             fresh = nn.Linear(incoming.in_features, incoming.out_features, device=incoming.weight.device)
             incoming.weight[mask] = fresh.weight[mask].to(incoming.weight.dtype)
@@ -452,6 +454,13 @@ def recycle_dead_units(mlp: nn.Sequential, x: torch.Tensor,
                     if moment in state:
                         state[moment][index] = 0.0
     return torch.stack([mask.sum() for mask in dead]).tolist() if dead else []
+
+
+def live_unit_sample(storage: RolloutStorage) -> torch.Tensor:
+    """The rollout's observations the live units are counted on: :data:`LIVE_UNIT_SAMPLES` of them, evenly
+    spaced, [samples, num_obs]."""
+    observations = storage.observations.flatten(0, 1)
+    return observations[::max(1, len(observations) // LIVE_UNIT_SAMPLES)]
 
 
 class ActorCritic(nn.Module):
@@ -875,8 +884,7 @@ class PPO:
             self.optimizer.step()
             sums += torch.stack(logged)
             count += 1
-        observations = storage.observations.flatten(0, 1)
-        actor_live, critic_live = ac.live_units(observations[::max(1, len(observations) // LIVE_UNIT_SAMPLES)])
+        actor_live, critic_live = ac.live_units(live_unit_sample(storage))
         *means, explained, actor_live, critic_live = torch.cat(
             [sums / max(count, 1), explained[None], actor_live.min()[None], critic_live.min()[None]]
         ).tolist()  # one host sync per update
@@ -1170,9 +1178,7 @@ class Trainer:
         every = self.cfg.recycle_dead_units_every
         if every and (self.iteration + 1) % every == 0:
             # Before the normalizer moves: the units dead under the normalization this update saw.
-            observations = self.storage.observations.flatten(0, 1)
-            recycled = self.actor_critic.recycle_dead_units(
-                observations[::max(1, len(observations) // LIVE_UNIT_SAMPLES)], self.ppo.optimizer)
+            recycled = self.actor_critic.recycle_dead_units(live_unit_sample(self.storage), self.ppo.optimizer)
             losses.update({f"{name}/recycled_units": sum(counts) for name, counts in recycled.items()})
         self.actor_critic.update_normalization(self.storage.observations)
         return losses

@@ -281,8 +281,9 @@ class GaitEnv(VecEnv):
     def target_speed(self) -> torch.Tensor:
         """Forward speed each agent is asked for [m/s], [A]: reference speed x stride x cadence x
         :meth:`length_scale`."""
-        stride, cadence, _, _ = self._gait_scales()
-        return self.reference.speed(stride, cadence, self.length_scale())
+        # Read the scales once: the control step asks for the speed several times.
+        stride, cadence, global_scale, leg_scale = self._gait_scales()
+        return self.reference.speed(stride, cadence, global_scale * leg_scale)
 
     @property
     def pose_holder(self) -> Simulator:
