@@ -17,7 +17,9 @@ Rolls out the deterministic policy for
 for ``--seconds`` of simulated time each, and writes ``reports/policy_eval.json`` (fall rates, mean time
 to the first fall with agents that never fall counted at ``--seconds``, relative speed error of the agents
 that did not fall, relative stride-length and cycle-duration (cadence) errors of the strides the healthy
-agents completed before their first fall (:mod:`gaitwarp.gait.strides`), per grid cell and overall, fraction
+agents completed before their first fall (:mod:`gaitwarp.gait.strides`), per grid cell and overall, how far
+the healthy agents turned before their first fall (``healthy_heading_change_deg``, signed mean and mean of the
+magnitudes: a body that turns misses the speed along +z at its strides' lengths), fraction
 of the healthy gait cycle (each stride from one simulated right heel strike to the next) inside the normative
 band of Schwartz et al. 2008 for the sagittal hip, knee and ankle angles while upright (and on the reference's
 phase, ``normative_band_fraction_reference_phase``); torch's CPU thread count, as the falls of marginal agents move with it) and
@@ -204,6 +206,20 @@ def walk_strides(env: GaitEnv, joint_q: list[np.ndarray], upright: list[np.ndarr
             for a, n in enumerate(upright_steps)]
 
 
+def heading_change_deg(joint_q: list[np.ndarray], upright: list[np.ndarray]) -> np.ndarray:
+    """Each agent's turn [deg] from its first control step to its last one upright (per step ``joint_q`` [A,
+    57], whose 3:7 are the pelvis quaternion (x, y, z, w), and ``upright`` [A]): the change of the pelvis
+    heading (the yaw about +y of its +z from world +z, positive toward +x, the body's left), unwrapped over
+    the steps. The velocity reward asks for +z: a body that turns walks its strides but not the speed."""
+    quat = np.stack(joint_q, 1)[:, :, 3:7]  # [A, steps, 4]
+    xyz, w = quat[..., :3], quat[..., 3:]
+    t = 2.0 * np.cross(xyz, [0.0, 0.0, 1.0])
+    forward = np.array([0.0, 0.0, 1.0]) + w * t + np.cross(xyz, t)  # the pelvis +z in the world
+    yaw = np.unwrap(np.arctan2(forward[..., 0], forward[..., 2]), axis=1)
+    last = np.maximum(np.stack(upright, 1).sum(1) - 1, 0)  # a prefix of each agent's steps is upright
+    return np.degrees(yaw[np.arange(len(last)), last] - yaw[:, 0])
+
+
 def stride_errors(env: GaitEnv, reference: ReferenceMotion, strides: list[Strides], grid: np.ndarray):
     """Each agent's ``strides`` (:func:`walk_strides`) against its request: the relative errors of stride
     length and cycle duration (mean over an agent's strides, then over the agents with one), and per grid
@@ -324,6 +340,7 @@ def main(argv=None):
     cycle_phase_ref = (np.concatenate(phases)[mask] - env.reference.heel_strike_phase(spec, "R")) % 1.0
     fractions_ref = _band_fractions(phase_binned_angles(spec, np.concatenate(joint_q)[mask], cycle_phase_ref, "R"))
     speed_error = _speed_rel_error(speed_h, target_h, fallen_h)
+    turn = heading_change_deg(joint_q, upright)
     report = {
         "date": datetime.date.today().isoformat(),
         "checkpoint": os.path.relpath(os.path.abspath(args.policy), REPO),
@@ -341,6 +358,7 @@ def main(argv=None):
         "healthy_reference_muscle_demand": reference_muscle_demand(env, demand, fallen_h),
         "speed_rel_error": speed_error, "stride_rel_error": strides["stride_rel_error"],
         "cadence_rel_error": strides["cadence_rel_error"], "strides_before_first_fall": strides,
+        "healthy_heading_change_deg": {"mean": float(turn.mean()), "mean_abs": float(np.abs(turn).mean())},
         "normative_band_fraction": fractions,
         "normative_band_fraction_reference_phase": fractions_ref,
         "healthy_joint_angles_deg": report_angles,

@@ -22,9 +22,9 @@ case "$step" in
   bench) python3 scripts/bench_sim.py --device cuda:0 --agents 1024 4096 8192 16384 --reps 10 --peer --check --out "$out" ;;
   train)
     # The run lives in /tmp/gwrun, which outlasts a call while the machine stays warm. A fresh machine
-    # resumes from the checkpoint parts in runs/gait/ if a call carried them there (39 MB: a call of its
-    # own, e.g. carry runs/gait and `mkdir -p /tmp/gwrun && cat runs/gait/ckpt.part.* >
-    # /tmp/gwrun/checkpoint.pt`), else starts from the shipped policy's weights.
+    # resumes from the checkpoint parts (and log.csv) in runs/gait/, or runs/NAME/ for a named run, if a call
+    # carried them there (35-39 MB: a call of its own, carrying only the parts and the log), else starts from
+    # the shipped policy's weights.
     # A named run (the argument after agents) has its own folders and Warp kernel cache (side-by-side runs would
     # otherwise compile into one cache at once), takes the further arguments as train_policy.py options
     # and brings back only policy.pt and log.csv.
@@ -37,9 +37,10 @@ case "$step" in
       [ -d "$WARP_CACHE_PATH" ] || [ ! -d ~/.cache/warp ] || cp -r ~/.cache/warp "$WARP_CACHE_PATH"
     fi
     mkdir -p "$run" "$res"
-    if [ -z "$name" ] && [ ! -f "$run/checkpoint.pt" ] && ls runs/gait/ckpt.part.* >/dev/null 2>&1; then
-      cat runs/gait/ckpt.part.* > "$run/checkpoint.pt"
-      cp runs/gait/log.csv "$run/" 2>/dev/null || true
+    carried=runs/${name:-gait}
+    if [ ! -f "$run/checkpoint.pt" ] && ls "$carried"/ckpt.part.* >/dev/null 2>&1; then
+      cat "$carried"/ckpt.part.* > "$run/checkpoint.pt"
+      cp "$carried/log.csv" "$run/" 2>/dev/null || true
     fi
     init=()
     [ -f assets/policy/policy.pt ] && init=(--init-from assets/policy/policy.pt)

@@ -310,7 +310,7 @@ def test_resume_reads_env_options_newer_than_the_checkpoint_as_defaults():
 
 
 def test_env_options_parse_booleans_and_policies_from_before_the_per_agent_curriculum():
-    from gaitwarp.sim.gait_env import trained_env_options
+    from gaitwarp.sim.gait_env import GaitEnvConfig, trained_env_options
 
     module = load_script("train_policy")
     assert module.env_config_from(["curriculum_per_agent=0"]).curriculum_per_agent is False
@@ -322,15 +322,19 @@ def test_env_options_parse_booleans_and_policies_from_before_the_per_agent_curri
         module.env_config_from(["curriculum_per_agent=yes"])
     with pytest.raises(SystemExit, match="expected KEY=VALUE with KEY one of"):
         module.env_config_from(["stance_ankle=0"])
-    # A run recorded without the option drew every agent at one level: resumed, it still does (and asking
-    # for per-agent draws is an error); a new run from its policy file draws per agent.
-    assert trained_env_options({"alive_reward": 0.2}) == {"curriculum_per_agent": False, "alive_reward": 0.2}
+    # A run recorded without the options drew every agent at one level and did not observe its heading:
+    # resumed, it still does (and asking for per-agent draws is an error); a new run takes them by --env.
+    assert trained_env_options({"alive_reward": 0.2}) == {"curriculum_per_agent": False,
+                                                          "heading_observation": False, "alive_reward": 0.2}
     assert trained_env_options({"curriculum_per_agent": True})["curriculum_per_agent"] is True
+    assert trained_env_options({"heading_observation": True})["heading_observation"] is True
     older = {"alive_reward": 0.2}
     module._EnvOptions(module.env_config_from([], trained_env_options(older))).load_state_dict(older)
     with pytest.raises(SystemExit, match="curriculum_per_agent"):
         module._EnvOptions(module.env_config_from([], {"alive_reward": 0.2})).load_state_dict(older)
-    assert module.env_config_from([], {"alive_reward": 0.2}).curriculum_per_agent is True
+    fresh = module.env_config_from(["heading_observation=1"], trained_env_options(older))
+    assert fresh.heading_observation is True and fresh.curriculum_per_agent is False
+    assert GaitEnvConfig().heading_observation is True  # a run from the defaults observes it
 
 
 def test_train_policy_refuses_a_learning_rate_above_the_schedules_cap(tmp_path, capsys):

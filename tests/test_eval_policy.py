@@ -118,3 +118,21 @@ def test_stride_errors_read_each_request_scaled_to_the_body(spec):
     assert errors["agents_with_strides"] == 2 and errors["strides"] == 5
     cell = next(c for c in errors["grid"] if (c["stride"], c["cadence"]) == (1.25, 0.75))
     np.testing.assert_allclose([cell["stride_ratio"], cell["cadence_ratio"]], [1.0, 1.0], rtol=1e-5)
+
+
+def test_heading_change_is_the_unwrapped_turn_up_to_each_agents_last_upright_step():
+    from gaitwarp.sim.rotations import quat_mul
+
+    module = load_script("eval_policy")
+    steps = 50
+    # Agent 0 turns 0.1 rad per step toward +x, past half a revolution; agent 1 turns -0.02 rad per step but
+    # falls after 20 steps; agent 2 rolls about its own +z, which leaves its heading where it was.
+    yaw = np.stack([0.3 + 0.1 * np.arange(steps), -0.02 * np.arange(steps), np.full(steps, 1.0)])
+    roll = np.stack([np.zeros(steps), np.zeros(steps), 0.05 * np.arange(steps)])
+    turn = np.stack([np.zeros_like(yaw), np.sin(yaw / 2), np.zeros_like(yaw), np.cos(yaw / 2)], -1)
+    tilt = np.stack([np.zeros_like(roll), np.zeros_like(roll), np.sin(roll / 2), np.cos(roll / 2)], -1)
+    quat = quat_mul(turn, tilt)  # [A, steps, 4]
+    joint_q = [np.concatenate([np.zeros((3, 3)), quat[:, i], np.zeros((3, 50))], 1) for i in range(steps)]
+    upright = [np.array([True, i < 20, True]) for i in range(steps)]
+    np.testing.assert_allclose(module.heading_change_deg(joint_q, upright),
+                               np.degrees([0.1 * (steps - 1), -0.02 * 19, 0.0]), atol=1e-9)

@@ -12,12 +12,13 @@ from gaitwarp.gait.angles import normative_reference, sagittal_coordinates
 from gaitwarp.learn.muscle_net import MuscleCoordinationNetwork
 from gaitwarp.learn.ppo import Trainer, TrainerConfig
 from gaitwarp.learn.samplers import ConditionSampler
-from gaitwarp.sim.conditions import FIELDS, ConditionLayout
+from gaitwarp.sim.conditions import FIELDS, ConditionLayout, Conditions
 from gaitwarp.sim.balance import GAIN_NAMES, TUNED_GAINS
 from gaitwarp.sim.gait_env import HOLDING_OFFSETS, HOLDING_PHASES, GaitEnv, GaitEnvConfig
 from gaitwarp.sim.muscle_control import network_input_size
 from gaitwarp.sim.passive_load import reference_passive_ratio
 from gaitwarp.sim.reference_motion import ReferenceMotion, mirror_joint_q
+from gaitwarp.sim.rotations import quat_mul, quat_rotate
 from gaitwarp.sim.simulator import Simulator
 
 
@@ -45,8 +46,12 @@ def test_shapes_and_finiteness(spec, reference):
     assert network_input_size(env.msm.moment_arm_layout) == network_input_size_for(spec)
     obs = env.reset()
     assert obs.shape == (3, env.num_obs) and env.num_actions == spec.dof_count - 6 + 1
-    # 23 bodies x (position 3, 6D rotation 6, velocity 3, angular velocity 3) + phase 2 + J^T P 50 + C 279
-    assert env.num_obs == 23 * 15 + 2 + 50 + (2 + 9 + 2 + 132 + 134)
+    # 23 bodies x (position 3, 6D rotation 6, velocity 3, angular velocity 3) + phase 2 + heading 2 + J^T P 50
+    # + C 279
+    assert env.num_obs == 23 * 15 + 2 + 2 + 50 + (2 + 9 + 2 + 132 + 134)
+    before = _env(spec, reference, heading_observation=False)  # as policies from before Session 37 observe
+    assert before.num_obs == env.num_obs - 2
+    assert before.mirror_maps()[0].index.shape == (before.num_obs,)
     obs, reward, done, extras = env.step(torch.randn(3, env.num_actions))
     assert torch.isfinite(obs).all() and torch.isfinite(reward).all()
     assert reward.shape == (3,) and done.dtype == torch.bool and extras["time_outs"].shape == (3,)
@@ -282,6 +287,41 @@ def _sided(name):
     return name
 
 
+def _yaw(angle: float) -> np.ndarray:
+    """The unit quaternion (x, y, z, w) of a turn by ``angle`` [rad] about +y (up)."""
+    return np.array([0.0, math.sin(angle / 2.0), 0.0, math.cos(angle / 2.0)])
+
+
+def test_heading_observation_is_the_pelvis_yaw_and_the_rest_is_heading_invariant(spec, reference):
+    # Agent 1 is agent 0 turned 0.7 rad about +y: only the heading entries tell them apart, by that turn.
+    layout = ConditionLayout.from_spec(spec)
+    torch.manual_seed(0)
+    net = MuscleCoordinationNetwork(network_input_size_for(spec), spec.muscle_count, hidden=(32, 32))
+    env = GaitEnv(spec, 2, reference, net, ConditionSampler(layout), device="cpu",
+                  conditions=Conditions.healthy(layout, 2, "cpu"))
+    q = reference.pose(torch.tensor([0.3]))[0].double().numpy()
+    q[:, 3:7] = quat_mul(_yaw(0.2), q[:, 3:7])
+    turned = q.copy()
+    turned[:, 0:3] = quat_rotate(_yaw(0.7), q[:, 0:3])
+    turned[:, 3:7] = quat_mul(_yaw(0.7), q[:, 3:7])
+    qd = np.zeros((2, spec.dof_count))
+    qd[:, 6:] = np.random.default_rng(1).normal(0.0, 0.5, spec.dof_count - 6)  # joint rates, the same for both
+    env.sim.reset(joint_q=torch.tensor(np.concatenate([q, turned]), dtype=torch.float32),
+                  joint_qd=torch.tensor(qd, dtype=torch.float32))
+    env.sim.eval_jacobians()
+    obs = env._observation()
+    heading = slice(23 * 15 + 2, 23 * 15 + 4)  # after the bodies and the phase
+    forward = quat_rotate(np.concatenate([q, turned])[:, 3:7], np.array([0.0, 0.0, 1.0]))
+    yaw = np.arctan2(forward[:, 0], forward[:, 2])  # the pelvis +z's direction from world +z
+    assert abs(yaw[1] - yaw[0] - 0.7) < 1e-6 and abs(yaw[0]) > 0.1
+    torch.testing.assert_close(obs[:, heading], torch.tensor(np.stack([np.sin(yaw), np.cos(yaw)], 1),
+                                                             dtype=torch.float32), atol=1e-5, rtol=0)
+    rest = torch.ones(env.num_obs, dtype=torch.bool)
+    rest[heading] = False
+    assert obs[0, rest].abs().max() > 0.5
+    torch.testing.assert_close(obs[1, rest], obs[0, rest], atol=1e-4, rtol=0)
+
+
 def test_mirror_maps_match_the_simulated_mirror_image(spec, reference):
     # Agent 0: a random anatomy in a perturbed reference pose with random velocities. Agent 1: its mirror image,
     # built independently of GaitEnv.mirror_maps (conditions swapped by name, the pose by mirror_joint_q, the
@@ -299,6 +339,7 @@ def test_mirror_maps_match_the_simulated_mirror_image(spec, reference):
     rng = np.random.default_rng(0)
     q, qd = (x.double().numpy() for x in reference.pose(torch.tensor([0.3])))
     q[:, 7:] += rng.normal(0.0, 0.1, q[:, 7:].shape)
+    q[:, 3:7] = quat_mul(_yaw(0.4), q[:, 3:7])  # turned away from +z: the mirror image turns the other way
     qd += rng.normal(0.0, 0.5, qd.shape)
     joint_velocity = np.zeros_like(q)
     joint_velocity[:, 7:] = qd[:, 6:]  # non-root DoFs are the non-root coordinates' rates

@@ -109,6 +109,11 @@ class GaitEnvConfig:
     the cycle (``eval_policy.py``'s ``reference_passive_load``)."""
     velocity_window: float = 1.0
     """Time constant [s] of the running average of forward velocity that the velocity reward reads."""
+    heading_observation: bool = True
+    """Observe (sin, cos) of the pelvis heading (yaw about +y from +z, the direction the velocity reward asks
+    for). The rest of the observation is in the heading frame, so without it a body that turns cannot tell:
+    Session 37's fresh run g2 stepped at the requested cadence but its healthy bodies turned right by 6 to 145
+    deg within 10 s, so their speed along +z fell 58 % short. False: policies trained before Session 37."""
     head_acceleration_weight: float = 0.02
     """r_head = exp(-w |head linear acceleration [m/s^2]|^2 ...)."""
     head_orientation_weight: float = 5.0
@@ -316,10 +321,11 @@ class GaitEnv(VecEnv):
         velocity = torch_to_heading_frame(body_qd[:, :, :3], cos, sin)
         angular = torch_to_heading_frame(body_qd[:, :, 3:], cos, sin)
         phase = 2.0 * math.pi * self.phase
+        heading = [torch.stack([sin, cos], dim=1)] if self.config.heading_observation else []
         return torch.cat([
             position.reshape(self.num_envs, -1), six_d, velocity.reshape(self.num_envs, -1),
             0.1 * angular.reshape(self.num_envs, -1), torch.sin(phase)[:, None], torch.cos(phase)[:, None],
-            self.sim.torch("jtp")[:, 6:] / NETWORK_INPUT_SCALE, self._normalized_conditions(),
+            *heading, self.sim.torch("jtp")[:, 6:] / NETWORK_INPUT_SCALE, self._normalized_conditions(),
         ], dim=1)
 
     def mirror_maps(self) -> tuple[SignedPermutation, SignedPermutation]:
@@ -328,9 +334,9 @@ class GaitEnv(VecEnv):
         Each observation block maps body by body onto the mirror body (:func:`mirror_body_map`): positions
         and linear velocities flip x, rotations R -> S R S up to the signs of the body's axes (S = diag(-1,
         1, 1)), angular velocities (axial vectors) flip y and z; the phase moves half a cycle (the reference
-        is left/right symmetric, so its mirror image half a cycle on is itself); the passive generalized
-        forces and the residual actions map as the joint coordinates (:func:`mirror_joint_q`); conditions
-        swap their left and right columns; the phase-speed action stays. ``tests/test_gait_env.py`` checks
+        is left/right symmetric, so its mirror image half a cycle on is itself); the heading's sine flips; the
+        passive generalized forces and the residual actions map as the joint coordinates
+        (:func:`mirror_joint_q`); conditions swap their left and right columns; the phase-speed action stays. ``tests/test_gait_env.py`` checks
         the observation map against the simulated mirror image of a state. Raises ``ValueError`` if the
         reference cycle, a condition's bounds or the conditioned muscles are not left/right symmetric (then
         no such map exists).
@@ -360,8 +366,10 @@ class GaitEnv(VecEnv):
             raise NotImplementedError("mirror_maps needs body frames that mirror onto each other up to axis signs")
         rotation_sign = (s[None, :, None] * s[None, None, :2] * frame_sign[:, None, :2]).flatten()
         rotation = per_body(torch.ones(6))[0], rotation_sign
-        blocks = [per_body(s), rotation, per_body(s), per_body(-s),
-                  (torch.tensor([0, 1]), torch.tensor([-1.0, -1.0])), (coordinate.index, coordinate.sign)]
+        blocks = [per_body(s), rotation, per_body(s), per_body(-s), (torch.tensor([0, 1]), torch.tensor([-1.0, -1.0]))]
+        if self.config.heading_observation:  # the mirror image turns the other way: sin(yaw) flips
+            blocks.append((torch.tensor([0, 1]), torch.tensor([-1.0, 1.0])))
+        blocks.append((coordinate.index, coordinate.sign))
         for f in FIELDS:
             names = self.msm.condition_layout.column_names[f]
             image = [names.index(mirror_name(n, names)) for n in names]
@@ -699,8 +707,8 @@ def trained_env_options(env_config: dict) -> dict:
     """The :class:`GaitEnvConfig` options a run was trained with, from the ``env_config`` its export or
     checkpoint recorded: options added since read as their defaults, except those whose default changed
     what a run did."""
-    # Runs from before the option drew every agent at the curriculum level.
-    return {"curriculum_per_agent": False, **env_config}
+    # Runs from before the options drew every agent at the curriculum level and did not observe the heading.
+    return {"curriculum_per_agent": False, "heading_observation": False, **env_config}
 
 
 def trained_conditions(payload: dict, sampler: ConditionSampler, count: int,
