@@ -337,6 +337,25 @@ def test_env_options_parse_booleans_and_policies_from_before_the_per_agent_curri
     assert GaitEnvConfig().heading_observation is True  # a run from the defaults observes it
 
 
+def test_a_new_run_from_the_shipped_policy_keeps_its_observation_and_a_fresh_policy_takes_the_heading(tmp_path):
+    """The shipped file was trained before the heading observation: a run from its weights must observe what it
+    did, and a fresh policy on its muscle network may observe the heading."""
+    from gaitwarp.learn.checkpoint import load_checkpoint
+
+    shipped = load_checkpoint(str(cli.SHIPPED_POLICY))
+    assert "heading_observation" not in shipped["env_config"]
+    args = ["train", "--device", "cpu", "--envs", "2", "--minutes", "0.02", "--steps-per-env", "2",
+            "--muscle-buffer", "100", "--muscle-warmup", "2", "--no-progress", "--freeze-muscles",
+            "--init-from", str(cli.SHIPPED_POLICY)]
+    cli.main(args + ["--run", str(tmp_path / "continued")])
+    continued = load_checkpoint(str(tmp_path / "continued" / "policy.pt"))
+    assert continued["num_obs"] == shipped["num_obs"] and continued["env_config"]["heading_observation"] is False
+    assert continued["iteration"] > shipped["iteration"]
+    cli.main(args + ["--init-muscles-only", "--env", "heading_observation=1", "--run", str(tmp_path / "fresh")])
+    fresh = load_checkpoint(str(tmp_path / "fresh" / "policy.pt"))
+    assert fresh["num_obs"] == shipped["num_obs"] + 2 and fresh["env_config"]["heading_observation"] is True
+
+
 def test_train_policy_refuses_a_learning_rate_above_the_schedules_cap(tmp_path, capsys):
     module = load_script("train_policy")
     with pytest.raises(SystemExit):
