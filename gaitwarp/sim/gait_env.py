@@ -112,8 +112,9 @@ class GaitEnvConfig:
     heading_observation: bool = True
     """Observe (sin, cos) of the pelvis heading (yaw about +y from +z, the direction the velocity reward asks
     for). The rest of the observation is in the heading frame, so without it a body that turns cannot tell:
-    Session 37's fresh run g2 stepped at the requested cadence but its healthy bodies turned right by 6 to 145
-    deg within 10 s, so their speed along +z fell 58 % short. False: policies trained before Session 37."""
+    Session 37's fresh run g2 stepped at the requested cadence, but its healthy bodies turned 114 deg on
+    average (either way) within 10 s, so their speed along +z fell 58 % short. False: policies trained before
+    Session 37."""
     head_acceleration_weight: float = 0.02
     """r_head = exp(-w |head linear acceleration [m/s^2]|^2 ...)."""
     head_orientation_weight: float = 5.0
