@@ -9,8 +9,10 @@
 # Results land under $OUT (or out/gpu). The first run on a fresh machine also compiles the kernels (~2 min).
 # Training resumes across calls (in /tmp/gwrun while the machine stays warm) and across machines: the
 # checkpoint comes back split into 15 MB parts (run/ckpt.part.*, as device results are at most 16 MB a
-# file); copy them into runs/gait/ here. On a fresh machine the train step resumes from them if a call
-# carried them (see the step), else from the shipped policy's weights (assets/policy/policy.pt).
+# file); copy them into runs/gait/ here. A named run brings back no parts: split them in its last call
+# (`split -b 15m /tmp/gwrun-NAME/checkpoint.pt $OUT/run-NAME/ckpt.part.`) and copy them into runs/NAME/.
+# On a fresh machine the train step resumes from them if a call carried them (see the step), else from
+# the shipped policy's weights (assets/policy/policy.pt).
 set -euo pipefail
 out=${OUT:-out/gpu}
 mkdir -p "$out"

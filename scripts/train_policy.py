@@ -233,10 +233,12 @@ def main(argv=None):
     resumed = None if fresh else load_checkpoint(checkpoint, map_location="cpu")
     init = load_checkpoint(args.init_from, map_location="cpu") if fresh and args.init_from else None
     # A resumed run keeps what it did; a new run from a policy file takes its options as that run had them (an
-    # option added since reads as what the run did: a fresh policy on an older file's options needs e.g.
-    # --env heading_observation=1 for the heading).
+    # option added since reads as what the run did), except that a fresh policy observes what new ones do.
     saved = resumed["extra"]["env_config"] if resumed else init["env_config"] if init else None
-    env_config = env_config_from(args.env, None if saved is None else trained_env_options(saved))
+    base = None if saved is None else trained_env_options(saved)
+    if init is not None and args.init_muscles_only:
+        base.pop("heading_observation")
+    env_config = env_config_from(args.env, base)
     print(options_note(env_config, f"the checkpoint {checkpoint}" if resumed else
                        f"{args.init_from}, then --env" if init else "--env"), flush=True)
     env = GaitEnv(spec, args.envs, reference, network, sampler, device=args.device, config=env_config,

@@ -337,9 +337,9 @@ def test_env_options_parse_booleans_and_policies_from_before_the_per_agent_curri
     assert GaitEnvConfig().heading_observation is True  # a run from the defaults observes it
 
 
-def test_a_new_run_from_the_shipped_policy_keeps_its_observation_and_a_fresh_policy_takes_the_heading(tmp_path):
+def test_a_run_from_the_shipped_weights_keeps_their_observation_and_a_fresh_policy_observes_the_heading(tmp_path):
     """The shipped file was trained before the heading observation: a run from its weights must observe what it
-    did, and a fresh policy on its muscle network may observe the heading."""
+    did, and a fresh policy on its muscle network observes the heading, as new policies do."""
     from gaitwarp.learn.checkpoint import load_checkpoint
 
     shipped = load_checkpoint(str(cli.SHIPPED_POLICY))
@@ -351,9 +351,10 @@ def test_a_new_run_from_the_shipped_policy_keeps_its_observation_and_a_fresh_pol
     continued = load_checkpoint(str(tmp_path / "continued" / "policy.pt"))
     assert continued["num_obs"] == shipped["num_obs"] and continued["env_config"]["heading_observation"] is False
     assert continued["iteration"] > shipped["iteration"]
-    cli.main(args + ["--init-muscles-only", "--env", "heading_observation=1", "--run", str(tmp_path / "fresh")])
+    cli.main(args + ["--init-muscles-only", "--run", str(tmp_path / "fresh")])
     fresh = load_checkpoint(str(tmp_path / "fresh" / "policy.pt"))
     assert fresh["num_obs"] == shipped["num_obs"] + 2 and fresh["env_config"]["heading_observation"] is True
+    assert fresh["env_config"]["pose_weight"] == shipped["env_config"]["pose_weight"]  # the file's other options
 
 
 def test_train_policy_refuses_a_learning_rate_above_the_schedules_cap(tmp_path, capsys):

@@ -126,12 +126,16 @@ def test_heading_change_is_the_unwrapped_turn_up_to_each_agents_last_upright_ste
     module = load_script("eval_policy")
     steps = 50
     # Agent 0 turns 0.1 rad per step toward +x, past half a revolution; agent 1 turns -0.02 rad per step but
-    # falls after 20 steps; agent 2 rolls about its own +z, which leaves its heading where it was.
+    # falls after 20 steps; agent 2 pitches about its own +x and rolls about its own +z, which leave its heading
+    # where it was.
     yaw = np.stack([0.3 + 0.1 * np.arange(steps), -0.02 * np.arange(steps), np.full(steps, 1.0)])
+    pitch = np.stack([np.zeros(steps), np.zeros(steps), 0.6 * np.sin(0.2 * np.arange(steps))])
     roll = np.stack([np.zeros(steps), np.zeros(steps), 0.05 * np.arange(steps)])
-    turn = np.stack([np.zeros_like(yaw), np.sin(yaw / 2), np.zeros_like(yaw), np.cos(yaw / 2)], -1)
-    tilt = np.stack([np.zeros_like(roll), np.zeros_like(roll), np.sin(roll / 2), np.cos(roll / 2)], -1)
-    quat = quat_mul(turn, tilt)  # [A, steps, 4]
+    zero = np.zeros_like(yaw)
+    turn = np.stack([zero, np.sin(yaw / 2), zero, np.cos(yaw / 2)], -1)
+    bow = np.stack([np.sin(pitch / 2), zero, zero, np.cos(pitch / 2)], -1)
+    tilt = np.stack([zero, zero, np.sin(roll / 2), np.cos(roll / 2)], -1)
+    quat = quat_mul(turn, quat_mul(bow, tilt))  # [A, steps, 4]
     joint_q = [np.concatenate([np.zeros((3, 3)), quat[:, i], np.zeros((3, 50))], 1) for i in range(steps)]
     upright = [np.array([True, i < 20, True]) for i in range(steps)]
     np.testing.assert_allclose(module.heading_change_deg(joint_q, upright),

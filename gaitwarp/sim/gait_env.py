@@ -111,10 +111,9 @@ class GaitEnvConfig:
     """Time constant [s] of the running average of forward velocity that the velocity reward reads."""
     heading_observation: bool = True
     """Observe (sin, cos) of the pelvis heading (yaw about +y from +z, the direction the velocity reward asks
-    for). The rest of the observation is in the heading frame, so without it a body that turns cannot tell:
-    Session 37's fresh run g2 stepped at the requested cadence, but its healthy bodies turned 114 deg on
-    average (either way) within 10 s, so their speed along +z fell 58 % short. False: policies trained before
-    Session 37."""
+    for). The rest of the observation is in the heading frame, so without it a body that turns cannot tell,
+    and walks its strides but not the speed along +z (Session 37 of reports/policy_training.md). False:
+    policies trained before Session 37."""
     head_acceleration_weight: float = 0.02
     """r_head = exp(-w |head linear acceleration [m/s^2]|^2 ...)."""
     head_orientation_weight: float = 5.0
@@ -337,8 +336,8 @@ class GaitEnv(VecEnv):
         1, 1)), angular velocities (axial vectors) flip y and z; the phase moves half a cycle (the reference
         is left/right symmetric, so its mirror image half a cycle on is itself); the heading's sine flips; the
         passive generalized forces and the residual actions map as the joint coordinates
-        (:func:`mirror_joint_q`); conditions swap their left and right columns; the phase-speed action stays. ``tests/test_gait_env.py`` checks
-        the observation map against the simulated mirror image of a state. Raises ``ValueError`` if the
+        (:func:`mirror_joint_q`); conditions swap their left and right columns; the phase-speed action stays.
+        ``tests/test_gait_env.py`` checks the observation map against the simulated mirror image of a state. Raises ``ValueError`` if the
         reference cycle, a condition's bounds or the conditioned muscles are not left/right symmetric (then
         no such map exists).
         """
