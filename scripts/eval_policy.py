@@ -59,6 +59,7 @@ from gaitwarp.sim.gait_env import (GaitEnv, env_options_from, heel_bodies, polic
                                    steps_to_first_fall, trained_conditions)
 from gaitwarp.sim.passive_load import reference_demand_ratio, reference_passive_ratio  # noqa: E402
 from gaitwarp.sim.reference_motion import ReferenceMotion  # noqa: E402
+from gaitwarp.sim.rotations import torch_heading  # noqa: E402
 from gaitwarp.sim.usd_asset import load_usd_asset  # noqa: E402
 
 GRID = (0.75, 1.0, 1.25)
@@ -211,11 +212,8 @@ def heading_change_deg(joint_q: list[np.ndarray], upright: list[np.ndarray]) -> 
     57], whose 3:7 are the pelvis quaternion (x, y, z, w), and ``upright`` [A]): the change of the pelvis
     heading (the yaw about +y of its +z from world +z, positive toward +x, the body's left), unwrapped over
     the steps. The velocity reward asks for +z: a body that turns walks its strides but not the speed."""
-    quat = np.stack(joint_q, 1)[:, :, 3:7]  # [A, steps, 4]
-    xyz, w = quat[..., :3], quat[..., 3:]
-    t = 2.0 * np.cross(xyz, [0.0, 0.0, 1.0])
-    forward = np.array([0.0, 0.0, 1.0]) + w * t + np.cross(xyz, t)  # the pelvis +z in the world
-    yaw = np.unwrap(np.arctan2(forward[..., 0], forward[..., 2]), axis=1)
+    cos, sin = torch_heading(torch.from_numpy(np.stack(joint_q, 1)[:, :, 3:7]))  # the observation's heading
+    yaw = np.unwrap(torch.atan2(sin, cos).numpy(), axis=1)
     last = np.maximum(np.stack(upright, 1).sum(1) - 1, 0)  # a prefix of each agent's steps is upright
     return np.degrees(yaw[np.arange(len(last)), last] - yaw[:, 0])
 

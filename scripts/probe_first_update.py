@@ -35,7 +35,7 @@ from gaitwarp.learn.policy_io import load_muscle_network  # noqa: E402
 from gaitwarp.learn.ppo import PPO, Trainer, TrainerConfig  # noqa: E402
 from gaitwarp.learn.samplers import ConditionSampler  # noqa: E402
 from gaitwarp.sim.conditions import ConditionLayout  # noqa: E402
-from gaitwarp.sim.gait_env import GaitEnv, GaitEnvConfig, env_options_from, trained_env_options  # noqa: E402
+from gaitwarp.sim.gait_env import GaitEnv, GaitEnvConfig, env_options_from, fresh_policy_env_options  # noqa: E402
 from gaitwarp.sim.muscle_control import network_input_size  # noqa: E402
 from gaitwarp.sim.muscle_layout import compute_anchors, compute_moment_arm_layout  # noqa: E402
 from gaitwarp.sim.reference_motion import ReferenceMotion  # noqa: E402
@@ -71,7 +71,7 @@ def main(argv=None):
                                         spec.muscle_count)
     network.load_state_dict(load_muscle_network(init, torch_device).state_dict())
     network.to(torch_device)
-    options = {**trained_env_options(init["env_config"]), **env_options_from(args.env)}  # as train_policy.py does
+    options = {**fresh_policy_env_options(init["env_config"]), **env_options_from(args.env)}  # as train_policy.py
     env = GaitEnv(spec, args.envs, ReferenceMotion.from_bvh(spec), network,
                   ConditionSampler(layout, device=torch_device), device=args.device, config=GaitEnvConfig(**options),
                   seed=args.seed, curriculum_level=0.0)

@@ -35,7 +35,8 @@ from gaitwarp.learn.muscle_training import MuscleNetworkTrainer, MuscleTrainingC
 from gaitwarp.learn.ppo import PPOConfig, Trainer, TrainerConfig  # noqa: E402
 from gaitwarp.learn.samplers import ConditionSampler, SamplingMode  # noqa: E402
 from gaitwarp.sim.conditions import ConditionLayout  # noqa: E402
-from gaitwarp.sim.gait_env import GaitEnv, GaitEnvConfig, env_options_from, trained_env_options  # noqa: E402
+from gaitwarp.sim.gait_env import (GaitEnv, GaitEnvConfig, env_options_from, fresh_policy_env_options,  # noqa: E402
+                                   trained_env_options)
 from gaitwarp.sim.muscle_control import network_input_size  # noqa: E402
 from gaitwarp.sim.muscle_layout import compute_anchors, compute_moment_arm_layout  # noqa: E402
 from gaitwarp.sim.reference_motion import ReferenceMotion  # noqa: E402
@@ -233,11 +234,13 @@ def main(argv=None):
     resumed = None if fresh else load_checkpoint(checkpoint, map_location="cpu")
     init = load_checkpoint(args.init_from, map_location="cpu") if fresh and args.init_from else None
     # A resumed run keeps what it did; a new run from a policy file takes its options as that run had them (an
-    # option added since reads as what the run did), except that a fresh policy observes what new ones do.
-    saved = resumed["extra"]["env_config"] if resumed else init["env_config"] if init else None
-    base = None if saved is None else trained_env_options(saved)
-    if init is not None and args.init_muscles_only:
-        base.pop("heading_observation")
+    # option added since reads as what the run did), a fresh policy with the observation new ones have.
+    if resumed:
+        base = trained_env_options(resumed["extra"]["env_config"])
+    elif init:
+        base = (fresh_policy_env_options if args.init_muscles_only else trained_env_options)(init["env_config"])
+    else:
+        base = None
     env_config = env_config_from(args.env, base)
     print(options_note(env_config, f"the checkpoint {checkpoint}" if resumed else
                        f"{args.init_from}, then --env" if init else "--env"), flush=True)

@@ -337,9 +337,9 @@ class GaitEnv(VecEnv):
         is left/right symmetric, so its mirror image half a cycle on is itself); the heading's sine flips; the
         passive generalized forces and the residual actions map as the joint coordinates
         (:func:`mirror_joint_q`); conditions swap their left and right columns; the phase-speed action stays.
-        ``tests/test_gait_env.py`` checks the observation map against the simulated mirror image of a state. Raises ``ValueError`` if the
-        reference cycle, a condition's bounds or the conditioned muscles are not left/right symmetric (then
-        no such map exists).
+        ``tests/test_gait_env.py`` checks the observation map against the simulated mirror image of a state.
+        Raises ``ValueError`` if the reference cycle, a condition's bounds or the conditioned muscles are not
+        left/right symmetric (then no such map exists).
         """
         spec, B = self.spec, self.msm.body_count
         body = torch.as_tensor(mirror_body_map(spec), dtype=torch.long)
@@ -709,6 +709,15 @@ def trained_env_options(env_config: dict) -> dict:
     what a run did."""
     # Runs from before the options drew every agent at the curriculum level and did not observe the heading.
     return {"curriculum_per_agent": False, "heading_observation": False, **env_config}
+
+
+def fresh_policy_env_options(env_config: dict) -> dict:
+    """The :class:`GaitEnvConfig` options of a fresh policy trained on a recorded run's (its ``env_config``,
+    e.g. ``train_policy.py --init-muscles-only``): that run's (:func:`trained_env_options`), but the observation
+    new policies have, as none of the run's policy is kept."""
+    options = trained_env_options(env_config)
+    del options["heading_observation"]
+    return options
 
 
 def trained_conditions(payload: dict, sampler: ConditionSampler, count: int,
