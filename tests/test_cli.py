@@ -369,9 +369,13 @@ def test_a_run_continues_the_fresh_run_g3_from_its_weights(tmp_path):
               "--muscle-buffer", "100", "--no-progress", "--freeze-muscles", "--learning-rate", "1e-4",
               "--init-from", str(seed_path), "--run", str(tmp_path / "g3")])
     continued = load_checkpoint(str(tmp_path / "g3" / "policy.pt"))
-    assert continued["num_obs"] == seed["num_obs"] and continued["env_config"] == seed["env_config"]
+    assert continued["num_obs"] == seed["num_obs"]
+    assert all(continued["env_config"][key] == value for key, value in seed["env_config"].items())
     assert continued["iteration"] > seed["iteration"]
     assert continued["curriculum_level"] >= seed["curriculum_level"]
+    # Its weights, moved by a couple of small updates (a fresh layer's would differ by their whole size).
+    first_layer = [file["policy"]["actor.0.weight"].float() for file in (seed, continued)]
+    assert (first_layer[0] - first_layer[1]).abs().max() < 0.1 * first_layer[0].abs().max()
 
 
 def test_train_policy_refuses_a_learning_rate_above_the_schedules_cap(tmp_path, capsys):
