@@ -45,6 +45,7 @@ import sys
 import numpy as np
 import torch
 import warp as wp
+from tqdm import tqdm
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
@@ -141,8 +142,9 @@ def reference_muscle_demand(env: GaitEnv, demand: np.ndarray | None, fallen: np.
             "worst_dofs": {names[d]: float(short[d]) for d in np.argsort(-short, kind="stable")[:3] if short[d] > 0}}
 
 
-def rollout(env: GaitEnv, policy: ActorCritic, seconds: float):
-    """Runs every agent for ``seconds``; returns fallen [A], time to the first fall [s] (``seconds`` if none)
+def rollout(env: GaitEnv, policy: ActorCritic, seconds: float, progress: str | None = None):
+    """Runs every agent for ``seconds`` (with a progress bar over the control steps labelled ``progress``, none
+    if None); returns fallen [A], time to the first fall [s] (``seconds`` if none)
     [A], forward speed [A] until then, the mean muscle activation over the agents' upright steps, and per
     control step the phases [A], joint_q [A, 57] (its first 7, the root's, are the pelvis pose), which agents
     have not fallen yet [A], the heel positions ``left`` / ``right`` [A, 3] and the muscles' generalized forces
@@ -156,8 +158,10 @@ def rollout(env: GaitEnv, policy: ActorCritic, seconds: float):
     heel_body = heel_bodies(env.spec)
     activation_sum = torch.zeros((), device=env.device)
     upright_steps = torch.zeros((), device=env.device)
+    bar = tqdm(total=steps, desc=progress, unit="step", disable=progress is None)
 
     def record(up: torch.Tensor) -> bool:
+        bar.update(1)
         forward.copy_(torch.where(up, env.sim.torch("body_q")[:, 0, 2], forward))  # frozen at the first fall
         phases.append(env.phase % 1.0)
         # Clones: the mask and the simulator's buffers change in place at the next step.
@@ -173,6 +177,7 @@ def rollout(env: GaitEnv, policy: ActorCritic, seconds: float):
         return len(upright) % STOP_CHECK_STEPS == 0 and not bool(up.any())
 
     count = steps_to_first_fall(env, obs, policy.act_inference, steps, record)
+    bar.close()
     fallen = (count < steps).cpu().numpy()
     time_to_fall = np.where(fallen, (count.cpu().numpy() + 1) * env.control_dt, seconds)
     mean_activation = float(activation_sum / upright_steps.clamp(min=1))
@@ -263,6 +268,7 @@ def main(argv=None):
                         help="GaitEnvConfig option to run the policy with instead of its own (repeatable)")
     parser.add_argument("--levels", type=float, nargs="*", default=[0.25, 0.5, 0.75], metavar="LEVEL",
                         help="curriculum levels in [0, 1] of the level sweep (none: no sweep)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     args = parser.parse_args(argv)
     bad = [level for level in args.levels if not 0.0 <= level <= 1.0]
     if bad:
@@ -287,8 +293,13 @@ def main(argv=None):
 
     env, policy = policy_environment(args.policy, spec, reference, healthy, sampler, device=device.alias,
                                      env_options=options)
+
+    def bar(name: str) -> str | None:
+        """The progress bar's label for a rollout, none with --no-progress."""
+        return None if args.no_progress else name
+
     fallen_h, fall_time_h, speed_h, activation_h, phases, joint_q, upright, heels, muscle_torque = rollout(
-        env, policy, args.seconds)
+        env, policy, args.seconds, bar("healthy"))
     # What the muscles gave the healthy body walking at stride = cadence = 1: what the other bodies' muscles
     # must reach to walk the same way.
     centre = ((grid[:, 0] == 1.0) & (grid[:, 1] == 1.0)).cpu().numpy()
@@ -300,7 +311,7 @@ def main(argv=None):
     full = sampler.sample(count, torch.Generator(device=torch_device).manual_seed(7), level=1.0)
     env_full, _ = policy_environment(args.policy, spec, reference, full, sampler, device=device.alias,
                                      env_options=options)
-    fallen_f, fall_time_f = rollout(env_full, policy, args.seconds)[:2]
+    fallen_f, fall_time_f = rollout(env_full, policy, args.seconds, bar("full range"))[:2]
     # Anatomies as the policy's training drew them at the level it reached, on the same grid: how far it
     # walks the bodies it has seen, against the healthy body and the full range that the targets ask for.
     payload = load_checkpoint(args.policy, map_location="cpu")
@@ -308,14 +319,14 @@ def main(argv=None):
     trained.gait[:] = grid
     env_trained, _ = policy_environment(args.policy, spec, reference, trained, sampler, device=device.alias,
                                         env_options=options)
-    fallen_t, fall_time_t, speed_t = rollout(env_trained, policy, args.seconds)[:3]
+    fallen_t, fall_time_t, speed_t = rollout(env_trained, policy, args.seconds, bar("trained range"))[:3]
     level_sweep = []
     for level in args.levels:
         drawn = sampler.sample(count, torch.Generator(device=torch_device).manual_seed(13), level=level)
         drawn.gait[:] = grid
         env_level, _ = policy_environment(args.policy, spec, reference, drawn, sampler, device=device.alias,
                                           env_options=options)
-        fallen_l, fall_time_l = rollout(env_level, policy, args.seconds)[:2]
+        fallen_l, fall_time_l = rollout(env_level, policy, args.seconds, bar(f"level {level:g}"))[:2]
         level_sweep.append({"curriculum_level": level, "fall_rate": float(fallen_l.mean()),
                             "mean_time_to_fall_s": float(fall_time_l.mean()),
                             "fall_rate_by_gait": fall_rate_by_gait(fallen_l, grid_np),

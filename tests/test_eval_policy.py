@@ -75,15 +75,17 @@ def _env(spec, conditions):
                    ConditionSampler(ConditionLayout.from_spec(spec)), device="cpu", conditions=conditions)
 
 
-def test_rollout_records_every_step_on_the_host_and_ends_in_the_envs_state(spec):
+def test_rollout_records_every_step_on_the_host_and_ends_in_the_envs_state(spec, capsys):
     module = load_script("eval_policy")
     env = _env(spec, Conditions.healthy(ConditionLayout.from_spec(spec), 2, "cpu"))
     policy = ActorCritic(env.num_obs, env.num_actions, ActorCriticConfig(actor_hidden=(8,), critic_hidden=(8,)))
     seconds = 0.3
     steps = int(round(seconds / env.control_dt))
     fallen, time_to_fall, speed, activation, phases, joint_q, upright, heels, muscle_torque = module.rollout(
-        env, policy, seconds)
+        env, policy, seconds, progress="healthy")
     assert len(phases) == len(joint_q) == len(upright) == len(muscle_torque) == steps
+    bar = capsys.readouterr().err  # its progress bar, to the last step
+    assert "healthy: 100%" in bar and f"{steps}/{steps}" in bar
     assert joint_q[0].shape == (2, env.sim.torch("joint_q").shape[1]) and heels["left"].shape == (2, steps, 3)
     assert all(isinstance(x, np.ndarray) for x in (*phases, *joint_q, *upright, *muscle_torque))
     # Each step its own copy (not one live buffer seen `steps` times), the last one the env's state now.
