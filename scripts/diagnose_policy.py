@@ -43,6 +43,7 @@ import sys
 
 import torch
 import warp as wp
+from tqdm import tqdm
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
@@ -180,6 +181,7 @@ def main(argv=None):
     parser.add_argument("--seconds", type=float, default=2.0)
     parser.add_argument("--env", action="append", default=[], metavar="KEY=VALUE",
                         help="GaitEnvConfig option to run with instead of the policy's own (repeatable)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = parser.parse_args(argv)
     if not os.path.isfile(args.policy):
         parser.error(f"--policy {args.policy!r}: file not found")
@@ -205,8 +207,8 @@ def main(argv=None):
     full = sampler.sample(args.agents, torch.Generator(device=torch_device).manual_seed(7), level=1.0)
     full_range = [(f"full_range_{field}_only" if field else "full_range", full_range_anatomy(full, healthy, field))
                   for field in (None, *ANATOMY_FIELDS)]
-    for name, conditions in (("policy", healthy), ("zero_residuals", healthy), ("trained_anatomies", trained),
-                             *full_range):
+    sets = [("policy", healthy), ("zero_residuals", healthy), ("trained_anatomies", trained), *full_range]
+    for name, conditions in tqdm(sets, desc="diagnose", unit="set", disable=args.no_progress):
         # The same seed: all start from the same phases.
         env, policy = policy_environment(args.policy, spec, reference, conditions, sampler, device=args.device,
                                          env_options=options)

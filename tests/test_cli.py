@@ -213,8 +213,10 @@ def test_diagnose_policy_compares_the_shipped_policy_with_zero_residuals(capsys)
     module.main(["--policy", str(cli.SHIPPED_POLICY), "--device", "cpu", "--agents", "2", "--seconds", "0.2",
                  "--env", "balance_feedback=1", "--env", "reference_sagittal=bvh",
                  "--env", "stance_ankle_feedback=0.5"])
-    out = capsys.readouterr().out
+    captured = capsys.readouterr()
+    out = captured.out
     report = json.loads(out[out.index("{"):out.rindex("}") + 1])
+    assert "diagnose: 100%" in captured.err and "8/8" in captured.err  # the progress bar, over every set
     full_range = ["full_range", "full_range_skeleton_only", "full_range_torsion_only", "full_range_muscle_length_only",
                   "full_range_muscle_force_only"]
     for key in ["policy_mean_upright_s", "zero_residuals_mean_upright_s", "trained_anatomies_mean_upright_s",
