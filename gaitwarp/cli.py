@@ -235,8 +235,6 @@ def _walk(spec, layout, policy_path: str, conditions, seconds: float, device, se
     ([frames, 57]) per recorded control step, the control rate ``frame_rate`` [Hz], its ``heel_strike`` times
     (:attr:`gaitwarp.gait.strides.Strides.heel_strike`), ``walked_s`` (the time recorded) and ``fell_after_s``
     (the time of the fall, one control step after the last recorded state; None if agent 0 stayed up)."""
-    from tqdm import tqdm
-
     import warp as wp
 
     from .export import GaitRecorder
@@ -258,10 +256,8 @@ def _walk(spec, layout, policy_path: str, conditions, seconds: float, device, se
     heels = {side: [] for side in heel_body}
     recorder.capture()
     steps = int(round(seconds / env.control_dt))
-    progress = tqdm(total=steps, desc="simulate (walking)", unit="step")
 
     def record(upright) -> bool:
-        progress.update(1)
         if not bool(upright[0]):
             return True  # agent 0 fell (and restarted): the recording ends
         recorder.capture()
@@ -273,8 +269,7 @@ def _walk(spec, layout, policy_path: str, conditions, seconds: float, device, se
         out["phases"].append(float(env.phase[0]) % 1.0)
         return False
 
-    upright_steps = int(steps_to_first_fall(env, obs, policy.act_inference, steps, record)[0])
-    progress.close()
+    upright_steps = int(steps_to_first_fall(env, obs, policy.act_inference, steps, record, "simulate (walking)")[0])
     if upright_steps < steps:
         out["fell_after_s"] = (upright_steps + 1) * env.control_dt
     out["joint_q"] = np.array(out["joint_q"]).reshape(len(out["joint_q"]), env.sim.torch("joint_q").shape[1])

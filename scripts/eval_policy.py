@@ -45,7 +45,6 @@ import sys
 import numpy as np
 import torch
 import warp as wp
-from tqdm import tqdm
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
@@ -158,10 +157,8 @@ def rollout(env: GaitEnv, policy: ActorCritic, seconds: float, progress: str | N
     heel_body = heel_bodies(env.spec)
     activation_sum = torch.zeros((), device=env.device)
     upright_steps = torch.zeros((), device=env.device)
-    bar = tqdm(total=steps, desc=progress, unit="step", disable=progress is None)
 
     def record(up: torch.Tensor) -> bool:
-        bar.update(1)
         forward.copy_(torch.where(up, env.sim.torch("body_q")[:, 0, 2], forward))  # frozen at the first fall
         phases.append(env.phase % 1.0)
         # Clones: the mask and the simulator's buffers change in place at the next step.
@@ -176,8 +173,7 @@ def rollout(env: GaitEnv, policy: ActorCritic, seconds: float, progress: str | N
         # (a host sync each time).
         return len(upright) % STOP_CHECK_STEPS == 0 and not bool(up.any())
 
-    count = steps_to_first_fall(env, obs, policy.act_inference, steps, record)
-    bar.close()
+    count = steps_to_first_fall(env, obs, policy.act_inference, steps, record, progress)
     fallen = (count < steps).cpu().numpy()
     time_to_fall = np.where(fallen, (count.cpu().numpy() + 1) * env.control_dt, seconds)
     mean_activation = float(activation_sum / upright_steps.clamp(min=1))

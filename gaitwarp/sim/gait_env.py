@@ -20,6 +20,7 @@ import newton
 import numpy as np
 import torch
 import warp as wp
+from tqdm import tqdm
 
 from ..gait.angles import normative_reference, sagittal_coordinates
 from ..kernels import assistance
@@ -755,21 +756,24 @@ def policy_environment(policy_path: str, spec: MusculoskeletonSpec, reference: R
     return env, load_policy(payload, policy_path, env.num_obs, env.num_actions, torch_device)
 
 
-def steps_to_first_fall(env: GaitEnv, obs: torch.Tensor, act, steps: int, on_step=None) -> torch.Tensor:
+def steps_to_first_fall(env: GaitEnv, obs: torch.Tensor, act, steps: int, on_step=None,
+                        progress: str | None = None) -> torch.Tensor:
     """Runs ``steps`` control steps from observations ``obs`` with actions ``act(obs)`` and no gradients;
     returns each agent's control steps before its first fall, [A] (``steps`` if it never fell).
 
     For a :func:`policy_environment` env, where every done is a fall (a fallen agent restarts, which is no
     longer its first episode). After each step ``on_step(upright)`` sees the agents not fallen yet, [A]
-    bool, with the env in that step's state; a True return stops the run there.
+    bool, with the env in that step's state; a True return stops the run there. ``progress`` labels a
+    progress bar over the control steps (None: no bar).
     """
     upright = torch.ones(env.num_envs, dtype=torch.bool, device=env.device)
     count = torch.zeros(env.num_envs, dtype=torch.long, device=env.device)
-    with torch.no_grad():
+    with torch.no_grad(), tqdm(total=steps, desc=progress, unit="step", disable=progress is None) as bar:
         for _ in range(steps):
             obs, _, done, _ = env.step(act(obs))
             upright &= ~done
             count += upright
+            bar.update(1)
             if on_step is not None and on_step(upright):
                 break
     return count
