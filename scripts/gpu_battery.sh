@@ -12,7 +12,7 @@
 # file); copy them into runs/gait/ here. A named run brings back no parts: split them in its last call
 # (`split -b 15m /tmp/gwrun-NAME/checkpoint.pt $OUT/run-NAME/ckpt.part.`) and copy them into runs/NAME/.
 # On a fresh machine the train step resumes from them if a call carried them (see the step), else from
-# the shipped policy's weights (assets/policy/policy.pt). The parts are git-ignored and do not outlast a
+# the shipped policy's weights (assets/policy/policy.pt). The parts are git-ignored and may not outlast a
 # session here: to continue a run in a later one, commit its policy.pt (under 5 MB) and pass `--init-from FILE`
 # after the name (the later --init-from wins): its weights, iteration and anatomy level, fresh optimiser moments.
 # One call carries at most 64 MiB with the checkout: p2 and .whl/ together are 53 MiB, so with a checkout over
