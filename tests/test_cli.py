@@ -361,13 +361,13 @@ def test_a_run_from_the_shipped_weights_keeps_their_observation_and_a_fresh_poli
 
 def test_a_run_continues_the_fresh_run_g3_from_its_weights(tmp_path):
     """assets/policy/fresh_g3.pt is what a later session continues run g3 from (its checkpoint does not outlast
-    a session): a run from it observes the heading as g3 did, at g3's iteration count (771 since Session 39) and
+    a session): a run from it observes the heading as g3 did, at g3's iteration count (988 since Session 40) and
     anatomy level."""
     from gaitwarp.learn.checkpoint import load_checkpoint
 
     seed_path = cli.SHIPPED_POLICY.parent / "fresh_g3.pt"
     seed = load_checkpoint(str(seed_path))
-    assert seed["env_config"]["heading_observation"] is True and seed["iteration"] == 771
+    assert seed["env_config"]["heading_observation"] is True and seed["iteration"] == 988
     cli.main(["train", "--device", "cpu", "--envs", "2", "--minutes", "0.02", "--steps-per-env", "2",
               "--muscle-buffer", "100", "--no-progress", "--freeze-muscles", "--learning-rate", "1e-4",
               "--init-from", str(seed_path), "--run", str(tmp_path / "g3")])
