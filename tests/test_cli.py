@@ -361,8 +361,7 @@ def test_a_run_from_the_shipped_weights_keeps_their_observation_and_a_fresh_poli
 
 def test_a_run_continues_the_fresh_run_g3_from_its_weights(tmp_path):
     """assets/policy/fresh_g3.pt is what a later session continues run g3 from (its checkpoint does not outlast
-    a session): a run from it observes the heading as g3 did, at g3's iteration count (988 since Session 40) and
-    anatomy level."""
+    a session): a run from it observes the heading as g3 did, at g3's iteration count and anatomy level."""
     from gaitwarp.learn.checkpoint import load_checkpoint
 
     seed_path = cli.SHIPPED_POLICY.parent / "fresh_g3.pt"
