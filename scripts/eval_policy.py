@@ -22,7 +22,9 @@ the healthy agents turned before their first fall (``healthy_heading_change_deg`
 magnitudes: a body that turns misses the speed along +z at its strides' lengths), fraction
 of the healthy gait cycle (each stride from one simulated right heel strike to the next) inside the normative
 band of Schwartz et al. 2008 for the sagittal hip, knee and ankle angles while upright (and on the reference's
-phase, ``normative_band_fraction_reference_phase``); torch's CPU thread count, as the falls of marginal agents move with it) and
+phase, ``normative_band_fraction_reference_phase``, and from each stride's initial contact, the right foot
+reaching the ground, ``normative_band_fraction_initial_contact``, with the median time from Zeni's heel strike
+to that contact, ``heel_strike_to_initial_contact_s``); torch's CPU thread count, as the falls of marginal agents move with it) and
 ``reports/policy_joint_angles.png``. For the full range and every level it also tells which bodies cannot hold
 the reference cycle still, their contracted muscles' passive torque beyond what all their muscles pull against
 it (``reference_passive_load``, :mod:`gaitwarp.sim.passive_load`), and which cannot give, even at full activation,
@@ -50,7 +52,8 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
 
 from gaitwarp.gait.angles import SAGITTAL, band_fraction, phase_binned_angles, plot_sagittal  # noqa: E402
-from gaitwarp.gait.strides import Strides, measure_strides, stride_cycle_angles  # noqa: E402
+from gaitwarp.gait.strides import (Strides, foot_heights, initial_contacts, measure_strides,  # noqa: E402
+                                   stride_cycle_angles)
 from gaitwarp.learn.checkpoint import load_checkpoint  # noqa: E402
 from gaitwarp.learn.ppo import ActorCritic  # noqa: E402
 from gaitwarp.learn.samplers import ConditionSampler  # noqa: E402
@@ -344,6 +347,18 @@ def main(argv=None):
     mask = np.concatenate([centre & up for up in upright])
     cycle_phase_ref = (np.concatenate(phases)[mask] - env.reference.heel_strike_phase(spec, "R")) % 1.0
     fractions_ref = _band_fractions(phase_binned_angles(spec, np.concatenate(joint_q)[mask], cycle_phase_ref, "R"))
+    # The same from each stride's true initial contact, the right foot's reaching the ground (the instant the
+    # normative curves' 0 % is), which Zeni's rule on the talus anticipates (gaitwarp.gait.strides).
+    rate = 1.0 / env.control_dt
+    contact_walks, contact_lead = [], []
+    for a in np.flatnonzero(centre):
+        walk = walks[a, :upright_steps[a]]
+        contacts = initial_contacts(foot_heights(spec, walk)["right"], rate)
+        contact_walks.append((walk, contacts))
+        for strike in healthy_strides[a].heel_strike["right"]:
+            after = contacts[(contacts >= strike - 0.3) & (contacts < strike + 0.3)]
+            contact_lead += [after[np.argmin(np.abs(after - strike))] - strike] if len(after) else []
+    fractions_contact = _band_fractions(stride_cycle_angles(spec, contact_walks, rate, "R"))
     speed_error = _speed_rel_error(speed_h, target_h, fallen_h)
     turn = heading_change_deg(joint_q, upright)
     report = {
@@ -366,6 +381,9 @@ def main(argv=None):
         "healthy_heading_change_deg": {"mean": float(turn.mean()), "mean_abs": float(np.abs(turn).mean())},
         "normative_band_fraction": fractions,
         "normative_band_fraction_reference_phase": fractions_ref,
+        "normative_band_fraction_initial_contact": fractions_contact,
+        "heel_strike_to_initial_contact_s": {"median": float(np.median(contact_lead)) if contact_lead else None,
+                                             "strikes": len(contact_lead)},
         "healthy_joint_angles_deg": report_angles,
         "mean_activation": activation_h,  # healthy agents, over their steps before the first fall
         "trained_range": {"curriculum_level": env_trained.curriculum_level,

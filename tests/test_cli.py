@@ -179,13 +179,14 @@ def test_train_then_evaluate_from_the_command_line(tmp_path, capsys):
     for key in ("healthy_fall_rate", "full_range_fall_rate", "speed_rel_error", "normative_band_fraction", "checkpoint"):
         assert key in report
     assert report["torch_threads"] == torch.get_num_threads()
-    assert set(report["normative_band_fraction"]) == set(report["normative_band_fraction_reference_phase"]) == {
-        "hip", "knee", "ankle", "mean"}
+    assert set(report["normative_band_fraction"]) == set(report["normative_band_fraction_reference_phase"]) == set(
+        report["normative_band_fraction_initial_contact"]) == {"hip", "knee", "ankle", "mean"}
     # 0.2 s holds no stride (two strikes of one foot are at least 0.5 s apart): no error, yet all 9 cells.
     assert report["stride_rel_error"] is None and report["cadence_rel_error"] is None
     assert report["strides_before_first_fall"]["strides"] == 0 and len(report["strides_before_first_fall"]["grid"]) == 9
     # Nor a gait cycle from one right heel strike to the next: no point of the curves, none inside the band.
-    assert report["normative_band_fraction"]["mean"] == 0.0
+    assert report["normative_band_fraction"]["mean"] == report["normative_band_fraction_initial_contact"]["mean"] == 0.0
+    assert report["heel_strike_to_initial_contact_s"] == {"median": None, "strikes": 0}
     assert 0.0 < report["mean_activation"] < 1.0  # over the healthy agents' upright steps
     trained = report["trained_range"]  # this run's export records per-agent draws at its level
     assert trained["level_per_agent"] is True

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 import torch
 
-from gaitwarp.gait.angles import phase_binned_angles
-from gaitwarp.gait.strides import cycle_phase, measure_strides, stride_cycle_angles
+from gaitwarp.gait.angles import normative_reference, phase_binned_angles
+from gaitwarp.gait.strides import cycle_phase, foot_heights, initial_contacts, measure_strides, stride_cycle_angles
 from gaitwarp.sim.gait_env import heel_bodies
 from gaitwarp.sim.reference_motion import ReferenceMotion, body_transforms
 from gaitwarp.sim.rotations import quat_mul, quat_rotate
@@ -117,3 +117,37 @@ def test_stride_cycle_angles_are_the_cycle_binned_at_its_known_phase(spec, refer
         np.testing.assert_allclose(measured[joint][covered], known[joint][covered], atol=2.0)
     with pytest.raises(ValueError, match="at least one walk"):
         stride_cycle_angles(spec, [], rate, "R")
+
+
+def test_initial_contacts_time_each_landing_after_a_swing():
+    """A foot that swings 0.06 m high over phases 0.6-1 of 1 s cycles (a half sine) and stands 3 mm into the
+    ground between, rocking up 6 mm once mid stance (under the 1 cm clearance): one contact per swing, where
+    the sine falls through 2 mm, known in closed form; none for the walk's first stance."""
+    rate = 30.0
+    t = np.arange(0.3, 4.3, 1.0 / rate)  # starts in stance
+    p = t % 1.0
+    swing = (p >= 0.6)
+    height = np.where(swing, 0.06 * np.sin(np.pi * (p - 0.6) / 0.4), -0.003)
+    height[np.abs(p - 0.3) < 0.05] = 0.006
+    contacts = initial_contacts(height, rate) + t[0]
+    landing = 0.6 + 0.4 * (1.0 - math.asin(0.002 / 0.06) / math.pi)  # the descent through 2 mm
+    np.testing.assert_allclose(contacts, np.arange(4) + landing, atol=2e-3)
+    assert len(initial_contacts(np.full(100, -0.003), rate)) == 0  # never lifted: no contact to time
+    with pytest.raises(ValueError, match="contact_height < clearance"):
+        initial_contacts(height, rate, contact_height=0.02)
+    with pytest.raises(ValueError, match=r"\[frames\]"):
+        initial_contacts(height[None], rate)
+
+
+def test_foot_heights_stand_the_normative_cycle_on_one_foot_and_mirror_the_legs(spec, reference):
+    """The normative cycle has its root lowered so its lowest foot-box corner is on the ground at every phase
+    (angles.normative_reference): the lower of the two feet is at 0. The cycle is left/right symmetric, so the
+    right foot's height is the left's half a cycle later, and each foot lands once a cycle."""
+    normative = normative_reference(spec, reference)
+    heights = foot_heights(spec, normative.joint_q)
+    n = normative.phase_count
+    np.testing.assert_allclose(np.minimum(heights["left"], heights["right"]), 0.0, atol=1e-6)
+    np.testing.assert_allclose(heights["right"], np.roll(heights["left"], -n // 2), atol=2e-3)
+    assert heights["right"].max() > 0.05  # its swing clears the ground
+    cycles = np.tile(heights["right"], 3)
+    assert len(initial_contacts(cycles, n)) == 3

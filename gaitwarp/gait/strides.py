@@ -6,6 +6,10 @@ maximum of the heel's (the talus body origin's) forward position relative to the
 pelvis's heading at each frame, not a world axis, so a body that turns is still measured. A stride is the
 pelvis's horizontal travel between two successive strikes of one foot, its duration their interval; the
 strides of both feet are pooled.
+
+A simulated walk also has its feet's true initial contacts (:func:`initial_contacts` on
+:func:`foot_heights`): the instant the normative curves' 0 % means. On the simulated talus, Zeni's rule fires
+30 to 55 ms (3 to 5 % of the cycle) before the foot reaches the ground (reports/policy_training.md, Session 41).
 """
 
 from __future__ import annotations
@@ -14,6 +18,7 @@ import dataclasses
 
 import numpy as np
 
+from ..sim.reference_motion import body_transforms, foot_corners
 from ..sim.rotations import quat_rotate
 from ..sim.spec import MusculoskeletonSpec
 from .angles import phase_binned_angles
@@ -63,6 +68,37 @@ def measure_strides(pelvis_q: np.ndarray, heel_position: dict[str, np.ndarray], 
         lengths.append(np.linalg.norm(np.diff(at, axis=0), axis=1))
         durations.append(np.diff(strikes[side]))
     return Strides(heel_strike=strikes, length=np.concatenate(lengths), duration=np.concatenate(durations))
+
+
+def foot_heights(spec: MusculoskeletonSpec, joint_q: np.ndarray) -> dict[str, np.ndarray]:
+    """``left`` / ``right`` -> height [m] of that foot's lowest box corner (talus and toe boxes, the contact
+    bodies) per frame, [F], for joint coordinates [F, C] on ``spec``'s own skeleton (bone scales 1: a healthy
+    body)."""
+    corners = foot_corners(spec, *body_transforms(spec, np.asarray(joint_q, dtype=np.float64)))[..., 1].min(-1)
+    feet = [spec.body_name[b] for b in np.flatnonzero(spec.body_contact)]
+    return {side: corners[:, [k for k, name in enumerate(feet) if name.endswith(s)]].min(1)
+            for side, s in (("left", "L"), ("right", "R"))}
+
+
+def initial_contacts(foot_height: np.ndarray, frame_rate: float, *, contact_height: float = 0.002,
+                     clearance: float = 0.01) -> np.ndarray:
+    """Initial contacts [s from the first frame] of one foot, ascending, from the height [m] of its lowest
+    point per frame [F] (:func:`foot_heights`): each descent to ``contact_height`` after the foot has been
+    above ``clearance`` (a swing; hysteresis, so a stance foot rocking on the ground adds none), interpolated
+    between the two frames around the crossing. None before the first swing: a walk that starts in stance
+    has no contact to time there."""
+    h = np.asarray(foot_height, dtype=np.float64)
+    if h.ndim != 1:
+        raise ValueError(f"foot_height must be [frames], got shape {h.shape}")
+    if not 0.0 <= contact_height < clearance:
+        raise ValueError(f"need 0 <= contact_height < clearance [m], got {contact_height} and {clearance}")
+    contacts, swinging = [], False
+    for i in range(1, h.size):
+        swinging |= h[i - 1] > clearance
+        if swinging and h[i - 1] > contact_height >= h[i]:
+            contacts.append((i - 1 + (h[i - 1] - contact_height) / (h[i - 1] - h[i])) / frame_rate)
+            swinging = False
+    return np.array(contacts)
 
 
 def cycle_phase(heel_strike: np.ndarray, frames: int, frame_rate: float) -> np.ndarray:
