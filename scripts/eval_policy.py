@@ -358,7 +358,8 @@ def main(argv=None):
         for strike in healthy_strides[a].heel_strike["right"]:
             after = contacts[(contacts >= strike - 0.3) & (contacts < strike + 0.3)]
             contact_lead += [after[np.argmin(np.abs(after - strike))] - strike] if len(after) else []
-    fractions_contact = _band_fractions(stride_cycle_angles(spec, contact_walks, rate, "R"))
+    curves_contact = stride_cycle_angles(spec, contact_walks, rate, "R")
+    fractions_contact = _band_fractions(curves_contact)
     speed_error = _speed_rel_error(speed_h, target_h, fallen_h)
     turn = heading_change_deg(joint_q, upright)
     report = {
@@ -385,6 +386,7 @@ def main(argv=None):
         "heel_strike_to_initial_contact_s": {"median": float(np.median(contact_lead)) if contact_lead else None,
                                              "strikes": len(contact_lead)},
         "healthy_joint_angles_deg": report_angles,
+        "healthy_joint_angles_initial_contact_deg": {joint: curve.tolist() for joint, curve in curves_contact.items()},
         "mean_activation": activation_h,  # healthy agents, over their steps before the first fall
         "trained_range": {"curriculum_level": env_trained.curriculum_level,
                           "level_per_agent": env_trained.config.curriculum_per_agent,
@@ -400,9 +402,10 @@ def main(argv=None):
         json.dump(report, f, indent=2)
     os.replace(path + ".tmp", path)
     label = "simulated (healthy, stride = cadence = 1, from its heel strikes)"
-    plot_sagittal({label: {k: np.array(v) for k, v in report_angles.items()}},
+    plot_sagittal({label: {k: np.array(v) for k, v in report_angles.items()},
+                   "the same from its initial contacts": curves_contact},
                   os.path.join(args.out, "policy_joint_angles.png"), title=os.path.basename(args.policy))
-    print(json.dumps({k: v for k, v in report.items() if k != "healthy_joint_angles_deg"}, indent=1))
+    print(json.dumps({k: v for k, v in report.items() if not k.startswith("healthy_joint_angles")}, indent=1))
 
 
 if __name__ == "__main__":
