@@ -24,7 +24,8 @@ of the healthy gait cycle (each stride from one simulated right heel strike to t
 band of Schwartz et al. 2008 for the sagittal hip, knee and ankle angles while upright (and on the reference's
 phase, ``normative_band_fraction_reference_phase``, and from each stride's initial contact, the right foot
 reaching the ground, ``normative_band_fraction_initial_contact``, with the median time from Zeni's heel strike
-to that contact, ``heel_strike_to_initial_contact_s``); torch's CPU thread count, as the falls of marginal agents move with it) and
+to that contact, ``heel_strike_to_initial_contact_s``); torch's CPU thread count, as the falls of marginal
+agents move with it) and
 ``reports/policy_joint_angles.png``. For the full range and every level it also tells which bodies cannot hold
 the reference cycle still, their contracted muscles' passive torque beyond what all their muscles pull against
 it (``reference_passive_load``, :mod:`gaitwarp.sim.passive_load`), and which cannot give, even at full activation,
@@ -350,14 +351,14 @@ def main(argv=None):
     # The same from each stride's true initial contact, the right foot's reaching the ground (the instant the
     # normative curves' 0 % is), which Zeni's rule on the talus anticipates (gaitwarp.gait.strides).
     rate = 1.0 / env.control_dt
-    contact_walks, contact_lead = [], []
+    contact_walks, contact_lag = [], []
     for a in np.flatnonzero(centre):
         walk = walks[a, :upright_steps[a]]
         contacts = initial_contacts(foot_heights(spec, walk)["right"], rate)
         contact_walks.append((walk, contacts))
         for strike in healthy_strides[a].heel_strike["right"]:
-            after = contacts[(contacts >= strike - 0.3) & (contacts < strike + 0.3)]
-            contact_lead += [after[np.argmin(np.abs(after - strike))] - strike] if len(after) else []
+            near = contacts[np.abs(contacts - strike) < 0.3]
+            contact_lag += [near[np.argmin(np.abs(near - strike))] - strike] if len(near) else []
     curves_contact = stride_cycle_angles(spec, contact_walks, rate, "R")
     fractions_contact = _band_fractions(curves_contact)
     speed_error = _speed_rel_error(speed_h, target_h, fallen_h)
@@ -383,8 +384,8 @@ def main(argv=None):
         "normative_band_fraction": fractions,
         "normative_band_fraction_reference_phase": fractions_ref,
         "normative_band_fraction_initial_contact": fractions_contact,
-        "heel_strike_to_initial_contact_s": {"median": float(np.median(contact_lead)) if contact_lead else None,
-                                             "strikes": len(contact_lead)},
+        "heel_strike_to_initial_contact_s": {"median": float(np.median(contact_lag)) if contact_lag else None,
+                                             "strikes": len(contact_lag)},
         "healthy_joint_angles_deg": report_angles,
         "healthy_joint_angles_initial_contact_deg": {joint: curve.tolist() for joint, curve in curves_contact.items()},
         "mean_activation": activation_h,  # healthy agents, over their steps before the first fall

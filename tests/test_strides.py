@@ -142,12 +142,24 @@ def test_initial_contacts_time_each_landing_after_a_swing():
 def test_foot_heights_stand_the_normative_cycle_on_one_foot_and_mirror_the_legs(spec, reference):
     """The normative cycle has its root lowered so its lowest foot-box corner is on the ground at every phase
     (angles.normative_reference): the lower of the two feet is at 0. The cycle is left/right symmetric, so the
-    right foot's height is the left's half a cycle later, and each foot lands once a cycle."""
+    right foot's height is the left's half a cycle later, and each foot lands once a cycle, nearer its own
+    heel strike than the other foot's (a swap of the sides would put it half a cycle off). The kinematic
+    cycle's heel comes down before Zeni's strike: its root is lowered onto the lowest corner at every phase."""
     normative = normative_reference(spec, reference)
     heights = foot_heights(spec, normative.joint_q)
     n = normative.phase_count
     np.testing.assert_allclose(np.minimum(heights["left"], heights["right"]), 0.0, atol=1e-6)
     np.testing.assert_allclose(heights["right"], np.roll(heights["left"], -n // 2), atol=2e-3)
     assert heights["right"].max() > 0.05  # its swing clears the ground
-    cycles = np.tile(heights["right"], 3)
-    assert len(initial_contacts(cycles, n)) == 3
+    for side, s in (("right", "R"), ("left", "L")):
+        landing = initial_contacts(np.tile(heights[side], 3), n) % 1.0  # three cycles of 1 s
+        assert len(landing) == 3
+        own, other = normative.heel_strike_phase(spec, s), normative.heel_strike_phase(spec, "L" if s == "R" else "R")
+        for phase in landing:
+            def gap(x):
+                return min(abs(phase - x), 1.0 - abs(phase - x))
+            assert gap(own) < gap(other)
+    with pytest.raises(ValueError, match=r"\[frames, coordinates\]"):
+        foot_heights(spec, normative.joint_q[0])
+    with pytest.raises(ValueError, match="frame_rate must be > 0"):
+        initial_contacts(heights["right"], 0.0)

@@ -8,8 +8,9 @@ pelvis's horizontal travel between two successive strikes of one foot, its durat
 strides of both feet are pooled.
 
 A simulated walk also has its feet's true initial contacts (:func:`initial_contacts` on
-:func:`foot_heights`): the instant the normative curves' 0 % means. On the simulated talus, Zeni's rule fires
-30 to 55 ms (3 to 5 % of the cycle) before the foot reaches the ground (reports/policy_training.md, Session 41).
+:func:`foot_heights`): the instant clinical gait curves, the normative band's among them, start from. On the
+simulated talus Zeni's rule fires before the foot reaches the ground: a median 20 ms for the shipped policy's
+healthy walk (``heel_strike_to_initial_contact_s`` in reports/policy_eval.json).
 """
 
 from __future__ import annotations
@@ -73,8 +74,11 @@ def measure_strides(pelvis_q: np.ndarray, heel_position: dict[str, np.ndarray], 
 def foot_heights(spec: MusculoskeletonSpec, joint_q: np.ndarray) -> dict[str, np.ndarray]:
     """``left`` / ``right`` -> height [m] of that foot's lowest box corner (talus and toe boxes, the contact
     bodies) per frame, [F], for joint coordinates [F, C] on ``spec``'s own skeleton (bone scales 1: a healthy
-    body)."""
-    corners = foot_corners(spec, *body_transforms(spec, np.asarray(joint_q, dtype=np.float64)))[..., 1].min(-1)
+    body; ground at y = 0, +y up)."""
+    joint_q = np.asarray(joint_q, dtype=np.float64)
+    if joint_q.ndim != 2:
+        raise ValueError(f"joint_q must be [frames, coordinates], got shape {joint_q.shape}")
+    corners = foot_corners(spec, *body_transforms(spec, joint_q))[..., 1].min(-1)
     feet = [spec.body_name[b] for b in np.flatnonzero(spec.body_contact)]
     return {side: corners[:, [k for k, name in enumerate(feet) if name.endswith(s)]].min(1)
             for side, s in (("left", "L"), ("right", "R"))}
@@ -85,11 +89,14 @@ def initial_contacts(foot_height: np.ndarray, frame_rate: float, *, contact_heig
     """Initial contacts [s from the first frame] of one foot, ascending, from the height [m] of its lowest
     point per frame [F] (:func:`foot_heights`): each descent to ``contact_height`` after the foot has been
     above ``clearance`` (a swing; hysteresis, so a stance foot rocking on the ground adds none), interpolated
-    between the two frames around the crossing. None before the first swing: a walk that starts in stance
-    has no contact to time there."""
+    between the two frames around the crossing; [K]. None before the first swing: a walk that starts in stance
+    has no contact to time there. A swing that scuffs the ground (down to ``contact_height`` after clearing
+    ``clearance``) lands there; a NaN frame crosses nothing."""
     h = np.asarray(foot_height, dtype=np.float64)
     if h.ndim != 1:
         raise ValueError(f"foot_height must be [frames], got shape {h.shape}")
+    if frame_rate <= 0.0:
+        raise ValueError(f"frame_rate must be > 0 [Hz], got {frame_rate}")
     if not 0.0 <= contact_height < clearance:
         raise ValueError(f"need 0 <= contact_height < clearance [m], got {contact_height} and {clearance}")
     contacts, swinging = [], False
