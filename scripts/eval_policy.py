@@ -338,8 +338,10 @@ def main(argv=None):
     # into 51 points of the gait cycle; a point no upright sample reached is NaN: outside the band.
     upright_steps = np.stack(upright, 1).sum(1)
     walks = np.stack(joint_q, 1)  # [A, steps, 57]
-    curves = stride_cycle_angles(spec, [(walks[a, :upright_steps[a]], healthy_strides[a].heel_strike["right"])
-                                        for a in np.flatnonzero(centre)], 1.0 / env.control_dt, "R")
+    rate = 1.0 / env.control_dt
+    centre_walks = {a: walks[a, :upright_steps[a]] for a in np.flatnonzero(centre)}
+    curves = stride_cycle_angles(spec, [(walk, healthy_strides[a].heel_strike["right"])
+                                        for a, walk in centre_walks.items()], rate, "R")
     report_angles = {joint: curve.tolist() for joint, curve in curves.items()}
     fractions = _band_fractions(curves)
     # The same on the reference's phase from the reference's own heel strike: what Sessions 1-31 reported. While
@@ -350,10 +352,8 @@ def main(argv=None):
     fractions_ref = _band_fractions(phase_binned_angles(spec, np.concatenate(joint_q)[mask], cycle_phase_ref, "R"))
     # The same from each stride's true initial contact, the right foot's reaching the ground (the instant the
     # normative curves' 0 % is), which Zeni's rule on the talus anticipates (gaitwarp.gait.strides).
-    rate = 1.0 / env.control_dt
     contact_walks, contact_lag = [], []
-    for a in np.flatnonzero(centre):
-        walk = walks[a, :upright_steps[a]]
+    for a, walk in centre_walks.items():
         contacts = initial_contacts(foot_heights(spec, walk)["right"], rate)
         contact_walks.append((walk, contacts))
         for strike in healthy_strides[a].heel_strike["right"]:
@@ -403,8 +403,7 @@ def main(argv=None):
         json.dump(report, f, indent=2)
     os.replace(path + ".tmp", path)
     label = "simulated (healthy, stride = cadence = 1, from its heel strikes)"
-    plot_sagittal({label: {k: np.array(v) for k, v in report_angles.items()},
-                   "the same from its initial contacts": curves_contact},
+    plot_sagittal({label: curves, "the same from its initial contacts": curves_contact},
                   os.path.join(args.out, "policy_joint_angles.png"), title=os.path.basename(args.policy))
     print(json.dumps({k: v for k, v in report.items() if not k.startswith("healthy_joint_angles")}, indent=1))
 
