@@ -8,7 +8,7 @@ import pytest
 import torch
 import warp as wp
 
-from gaitwarp.gait.angles import normative_reference, sagittal_coordinates
+from gaitwarp.gait.angles import landing_normative_reference, normative_reference, sagittal_coordinates
 from gaitwarp.learn.muscle_net import MuscleCoordinationNetwork
 from gaitwarp.learn.ppo import Trainer, TrainerConfig
 from gaitwarp.learn.samplers import ConditionSampler
@@ -91,6 +91,32 @@ def test_stance_ankle_feedback_scales_the_ankle_gains_only(spec, reference):
     torch.testing.assert_close(env.balance_gains, expected.repeat(3, 1))
 
 
+def test_reference_velocity_damping_damps_toward_the_reference_velocity(spec, reference):
+    """tau_des = kp (q_target - q) - kd (qd - share x qd_reference): at the reference's own pose and velocity,
+    with no residual, share 1 asks for no torque at all, share 0 for the damping -kd qd_reference, share 0.5
+    for half of it; a share outside [0, 1] is named."""
+    torques = {}
+    for share in (0.0, 0.5, 1.0):
+        env = _env(spec, reference, reference_velocity_damping=share)
+        env.reset()
+        q, qd = env._reference_pose()
+        env.sim.reset(None, joint_q=q, joint_qd=qd)
+        env.sim.eval_jacobians()
+        reference_q, residual, feedback = env.pd_target_parts(torch.zeros(3, env.num_actions))
+        wp.to_torch(env.controller.target_q).copy_(reference_q[:, 7:] + residual + feedback)
+        env.controller.eval_network_input(env.sim)
+        torques[share] = wp.to_torch(env.controller.desired_torque).clone()
+        kd = wp.to_torch(env.controller.dof_kd)[6:]
+    knee = 3  # TibiaR's DoF among the rotational ones (coordinate 10: FemurR's three come first)
+    assert float(qd[:, 6:].abs().max()) > 1.0  # [rad/s]: the cycle moves
+    torch.testing.assert_close(torques[1.0], torch.zeros_like(torques[1.0]), atol=1e-3, rtol=0)
+    torch.testing.assert_close(torques[0.0], -kd * qd[:, 6:], atol=1e-3, rtol=1e-4)
+    torch.testing.assert_close(torques[0.5], 0.5 * torques[0.0], atol=1e-3, rtol=1e-4)
+    assert float(torques[0.0][:, knee].abs().max()) > 1.0  # [N m]: the lag the option removes
+    with pytest.raises(ValueError, match=r"reference_velocity_damping must be in \[0, 1\], got 1.5"):
+        _env(spec, reference, reference_velocity_damping=1.5)
+
+
 def test_normative_reference_option_tracks_the_normative_cycle(spec, reference):
     """``reference_sagittal="normative"``: the env's cycle (its targets, rewards and resets) is the normative
     version of the walk it was given; the reward is maximal on it; an unknown value names the valid ones."""
@@ -103,7 +129,10 @@ def test_normative_reference_option_tracks_the_normative_cycle(spec, reference):
     torch.testing.assert_close(env.reward_terms()["step"], torch.ones(3), atol=1e-5, rtol=0)
     walk_q, _ = reference.pose(env.phase)
     assert float((q[:, 7:] - walk_q[:, 7:]).abs().max()) > 0.2  # [rad]: not the walk's angles
-    with pytest.raises(ValueError, match=r"reference_sagittal: 'walk' is not one of \('bvh', 'normative'\)"):
+    landing = _env(spec, reference, reference_sagittal="normative_landing")
+    np.testing.assert_array_equal(landing.reference.joint_q, landing_normative_reference(spec, reference).joint_q)
+    with pytest.raises(ValueError, match=r"reference_sagittal: 'walk' is not one of \('bvh', 'normative', "
+                                         r"'normative_landing'\)"):
         _env(spec, reference, reference_sagittal="walk")
 
 

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 import torch
 
-from gaitwarp.gait.angles import normative_reference, phase_binned_angles
+from gaitwarp.gait.angles import (landing_normative_reference, normative_band, normative_reference,
+                                 phase_binned_angles, sagittal_angles, sagittal_coordinates)
 from gaitwarp.gait.strides import cycle_phase, foot_heights, initial_contacts, measure_strides, stride_cycle_angles
 from gaitwarp.sim.gait_env import heel_bodies
 from gaitwarp.sim.reference_motion import ReferenceMotion, body_transforms
@@ -137,6 +138,37 @@ def test_initial_contacts_time_each_landing_after_a_swing():
         initial_contacts(height, rate, contact_height=0.02)
     with pytest.raises(ValueError, match=r"\[frames\]"):
         initial_contacts(height[None], rate)
+
+
+def test_landing_normative_reference_lands_each_foot_at_its_heel_strike_inside_the_band(spec, reference):
+    """The band's middle, kinematically, puts the right foot on the ground 11 % of the cycle before the heel
+    strike it is anchored at (the stance foot is then the higher one); the landing reference moves the angles
+    inside the band, at least its margin of 1 deg from either edge at every phase, until each foot comes down
+    (to 2 mm after a swing above 1 cm) within 1 % of the cycle of its own strike, and keeps the cycle
+    left/right symmetric."""
+    middle = normative_reference(spec, reference)
+    landing = landing_normative_reference(spec, reference)
+    n = landing.phase_count
+    for side, s in (("right", "R"), ("left", "L")):
+        strike = reference.heel_strike_phase(spec, s)
+        for cycle, early in ((middle, (0.08, 0.14)), (landing, (-0.01, 0.01))):
+            contact = initial_contacts(np.tile(foot_heights(spec, cycle.joint_q)[side], 3), n) % 1.0
+            assert len(contact) == 3
+            lead = (strike - contact + 0.5) % 1.0 - 0.5  # cycles before the strike
+            assert np.all((lead > early[0]) & (lead < early[1])), (side, lead)
+        own_cycle = (np.arange(n) / n - strike) % 1.0
+        for joint, angle in sagittal_angles(spec, landing.joint_q, s).items():
+            pct, lo, hi = normative_band(joint)
+            inside = np.minimum(angle - np.interp(own_cycle, pct / 100.0, lo, period=1.0),
+                                np.interp(own_cycle, pct / 100.0, hi, period=1.0) - angle)
+            assert inside.min() > 1.0 - 1e-6, (side, joint, inside.min())
+    right, left = sagittal_coordinates(spec, "R"), sagittal_coordinates(spec, "L")
+    np.testing.assert_allclose(landing.joint_q[:, list(right.values())],
+                               np.roll(landing.joint_q[:, list(left.values())], -n // 2, axis=0), atol=1e-9)
+    np.testing.assert_array_equal(np.delete(landing.joint_q, [1, *right.values(), *left.values()], axis=1),
+                                  np.delete(middle.joint_q, [1, *right.values(), *left.values()], axis=1))
+    with pytest.raises(ValueError, match="131 phases"):
+        landing_normative_reference(spec, ReferenceMotion.from_bvh(spec, phase_count=131))
 
 
 def test_foot_heights_stand_the_normative_cycle_on_one_foot_and_mirror_the_legs(spec, reference):

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..sim.reference_motion import ReferenceMotion, lowest_foot_height
+from ..sim.reference_motion import ReferenceMotion, body_transforms, foot_corners, lowest_foot_height
 from ..sim.spec import MusculoskeletonSpec
 
 NORMATIVE_PATH = Path(__file__).resolve().parents[2] / "assets" / "data" / "normative_schwartz2008.json"
@@ -154,6 +154,93 @@ def normative_reference(spec: MusculoskeletonSpec, reference: ReferenceMotion, s
             q[:, c] = np.radians(SAGITTAL[joint][1] * (clinical - (tilt if joint == "hip" else 0.0)))
     q[:, 1] -= lowest_foot_height(spec, q)
     return reference.with_coordinates(spec, q)
+
+
+LANDING_WINDOW = (0.64, 0.985)
+"""Part of each leg's cycle (from its heel strike) in which :func:`landing_normative_reference` holds its foot
+above the other: from just after toe-off (62 % in the normative band) to 1.5 % before its next initial contact."""
+
+
+def landing_normative_reference(spec: MusculoskeletonSpec, reference: ReferenceMotion, speed: str = "Free", *,
+                                clearance: float = 0.008, band_margin_deg: float = 1.0, iterations: int = 200
+                                ) -> ReferenceMotion:
+    """:func:`normative_reference` with its sagittal angles moved inside the band so that each foot lands at
+    its own heel strike.
+
+    On this skeleton the band's middle puts the swing foot level with the stance foot 11 % of the cycle before
+    the heel strike it is anchored at (its lowest corner reaches the ground at 14 % instead of 25 % of the
+    walk's cycle): a body that tracked it would land early, and its curves, read from that contact, would lag
+    the band. Here the hip, knee and ankle angles of the right leg get offsets [deg] per phase, the left leg
+    the same half a cycle later (the cycle stays symmetric), that keep the swing foot's lowest corner
+    ``clearance`` [m] above the stance foot's over :data:`LANDING_WINDOW` of its cycle, each offset within the
+    band less ``band_margin_deg``; among those, the offsets with the least sum of squares (relative to the
+    band's half-width) and of second differences over the phase. Found by ``iterations`` of Adam on a
+    quadratic penalty of the clearance (the foot heights' derivatives by finite differences: each foot's
+    height at a phase depends only on that phase's angles). The root height is then set, as there, to put
+    the lowest foot corner on the ground.
+
+    Raises:
+        ValueError: if the reference has an odd number of phases (no half-cycle shift on its grid).
+    """
+    base = normative_reference(spec, reference, speed)
+    n = base.phase_count
+    if n % 2:
+        raise ValueError(f"landing_normative_reference: the reference has {n} phases; the left leg's offsets are "
+                         f"the right's half a cycle later, which needs an even number")
+    joints = list(SAGITTAL)
+    coords = {side: [sagittal_coordinates(spec, side)[j] for j in joints] for side in ("R", "L")}
+    radians_per_deg = np.radians([SAGITTAL[j][1] for j in joints])[:, None]  # clinical deg -> coordinate
+    heel_strike = {"L": reference.heel_strike_phase(spec, "L")}
+    heel_strike["R"] = (heel_strike["L"] + 0.5) % 1.0
+    cycle = {side: (np.arange(n) / n - heel_strike[side]) % 1.0 for side in ("R", "L")}  # each leg's cycle
+    half_width = np.stack([np.interp(cycle["R"], normative_band(j, speed)[0] / 100.0,
+                                     (normative_band(j, speed)[2] - normative_band(j, speed)[1]) / 2.0, period=1.0)
+                           for j in joints])  # [3, n] on the right leg's phases
+    bound = half_width - band_margin_deg
+    window = {side: (cycle[side] >= LANDING_WINDOW[0]) & (cycle[side] <= LANDING_WINDOW[1]) for side in ("R", "L")}
+    contact = np.flatnonzero(spec.body_contact)
+    feet = {side: [k for k, b in enumerate(contact) if spec.body_name[b].endswith(side)] for side in ("R", "L")}
+    eps = 0.01  # [deg]
+
+    def angles(offset):
+        """Joint coordinates [7, n, C]: the offset cycle, then each leg's angle j moved by eps in turn."""
+        q = np.repeat(base.joint_q[None], 7, axis=0)
+        for side, o in (("R", offset), ("L", np.roll(offset, n // 2, axis=1))):
+            q[:, :, coords[side]] += (radians_per_deg * o).T
+        for k in range(3):
+            q[1 + k, :, coords["R"][k]] += radians_per_deg[k, 0] * eps
+            q[4 + k, :, coords["L"][k]] += radians_per_deg[k, 0] * eps
+        return q
+
+    def lowest(q):
+        corners = foot_corners(spec, *body_transforms(spec, q))[..., 1]
+        return {side: corners[..., feet[side], :].min(axis=(-2, -1)) for side in ("R", "L")}
+
+    def second_difference(x):
+        return np.roll(x, -1, axis=1) - 2.0 * x + np.roll(x, 1, axis=1)
+
+    offset = np.zeros((3, n))
+    moment, square = np.zeros_like(offset), np.zeros_like(offset)
+    stiffness = 1.0e5  # of the penalty [1/m^2]: a 1 mm shortfall weighs as much as 1/10 of the half-widths
+    for step in range(1, iterations + 1):
+        z = lowest(angles(offset))
+        dz_right = (z["R"][1:4] - z["R"][0]) / eps  # [3, n]: right foot height per deg of the right leg's angle
+        dz_left = (z["L"][4:7] - z["L"][0]) / eps
+        short_right = np.maximum(0.0, clearance - (z["R"][0] - z["L"][0])) * window["R"]
+        short_left = np.maximum(0.0, clearance - (z["L"][0] - z["R"][0])) * window["L"]
+        # The right leg's offset at phase i moves the right foot at i and the left foot at i + n/2.
+        grad = 2.0 * stiffness * ((short_left - short_right) * dz_right
+                                  + np.roll((short_right - short_left) * dz_left, -(n // 2), axis=1))
+        grad += 2.0 * offset / half_width ** 2 / offset.size
+        grad += 2.0 * second_difference(second_difference(offset) / half_width ** 2) / offset.size
+        moment = 0.9 * moment + 0.1 * grad
+        square = 0.999 * square + 0.001 * grad ** 2
+        rate = 0.15 * 0.99 ** (step / 4)  # [deg]
+        offset -= rate * (moment / (1 - 0.9 ** step)) / (np.sqrt(square / (1 - 0.999 ** step)) + 1e-12)
+        offset = np.clip(offset, -bound, bound)
+    q = angles(offset)[0]
+    q[:, 1] -= lowest_foot_height(spec, q)
+    return base.with_coordinates(spec, q)
 
 
 def plot_sagittal(curves: dict[str, dict[str, np.ndarray]], path: str | os.PathLike, title: str = "") -> None:

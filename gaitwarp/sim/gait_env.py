@@ -22,7 +22,7 @@ import torch
 import warp as wp
 from tqdm import tqdm
 
-from ..gait.angles import normative_reference, sagittal_coordinates
+from ..gait.angles import landing_normative_reference, normative_reference, sagittal_coordinates
 from ..kernels import assistance
 from ..learn.checkpoint import load_checkpoint
 from ..learn.muscle_net import NETWORK_INPUT_SCALE, MuscleCoordinationNetwork
@@ -41,7 +41,7 @@ from .spec import MusculoskeletonSpec
 
 FOOT_BODIES = ("TalusR", "TalusL")
 HEAD_BODY = "Head"
-REFERENCE_SAGITTAL = ("bvh", "normative")
+REFERENCE_SAGITTAL = ("bvh", "normative", "normative_landing")
 """Values of :attr:`GaitEnvConfig.reference_sagittal`."""
 STANCE_ANKLE_OFFSETS = ("raw", "reference")
 """Values of :attr:`GaitEnvConfig.stance_ankle_offset`."""
@@ -76,6 +76,12 @@ class GaitEnvConfig:
     ankle, which the reference gait itself has (behind it after heel strike, ahead of it in late stance), so
     on the shipped policy's healthy walk it moves the ankle target by +33 deg just after heel strike and by -32
     deg at 40-50 % of the cycle (``scripts/diagnose_policy.py``; reports/policy_training.md, Session 26)."""
+    reference_velocity_damping: float = 0.0
+    """Share in [0, 1] of the reference's joint velocity that the PD damping follows: tau_des = kp (q_target - q)
+    - kd (qd - share x qd_reference), given as a lead of the targets by share x (kd / kp) x qd_reference
+    (:meth:`GaitEnv.pd_target_parts`). 0: damping toward rest, as Generative GaitNet, which makes a joint
+    lag a moving target by (kd / kp) x its velocity, sqrt(2 / kp) = 0.08 s (7 % of the cycle) at the knee's
+    kp of 300 N m/rad (reports/policy_training.md, Session 42)."""
     stance_ankle_offset: str = "raw"
     """What the stance-ankle feedback reads: ``"raw"``, the centre of mass's forward offset from the stance
     ankle (SIMBICON's quantity), or ``"reference"``, that offset less the reference pose's at the agent's phase,
@@ -99,7 +105,9 @@ class GaitEnvConfig:
     reference_sagittal: str = "bvh"
     """The reference cycle's sagittal hip, knee and ankle angles: ``"bvh"``, the walk's (Generative GaitNet), or
     ``"normative"``, the middle of the normative band (:func:`gaitwarp.gait.angles.normative_reference`; the
-    rest of the pose is the walk's)."""
+    rest of the pose is the walk's), or ``"normative_landing"``, those angles moved inside the band so that each
+    foot lands at its heel strike (:func:`gaitwarp.gait.angles.landing_normative_reference`: the middle's swing
+    foot reaches the ground 11 % of the cycle early)."""
     reference_holding_ratio: float = 0.0
     """Bend each body's reference cycle into poses its muscles can hold: offsets of the sagittal ankle, knee and
     hip angles (ankles first) at :data:`HOLDING_PHASES` phases, each the smallest of :data:`HOLDING_OFFSETS` at
@@ -157,7 +165,7 @@ class GaitEnv(VecEnv):
         num_envs: Number of agents.
         reference: The reference cycle (:meth:`ReferenceMotion.from_bvh`); with ``config.reference_sagittal``
             ``"normative"`` the env tracks :func:`gaitwarp.gait.angles.normative_reference` of it (``reference``
-            attribute).
+            attribute), with ``"normative_landing"`` :func:`gaitwarp.gait.angles.landing_normative_reference`.
         network: The muscle-coordination network the substeps run (trained elsewhere).
         sampler: Draws the anatomies and gait conditions of (re)started agents.
         device: Warp device.
@@ -186,11 +194,16 @@ class GaitEnv(VecEnv):
         if not 0.0 <= self.config.curriculum_top_share <= 1.0:
             raise ValueError(f"GaitEnvConfig.curriculum_top_share must be in [0, 1], got "
                              f"{self.config.curriculum_top_share}")
+        if not 0.0 <= self.config.reference_velocity_damping <= 1.0:
+            raise ValueError(f"GaitEnvConfig.reference_velocity_damping must be in [0, 1], got "
+                             f"{self.config.reference_velocity_damping}")
         if self.config.reference_holding_ratio < 0.0:
             raise ValueError(f"GaitEnvConfig.reference_holding_ratio must be >= 0 (0: the reference unbent), got "
                              f"{self.config.reference_holding_ratio}")
         if self.config.reference_sagittal == "normative":
             reference = normative_reference(spec, reference)
+        elif self.config.reference_sagittal == "normative_landing":
+            reference = landing_normative_reference(spec, reference)
         self.spec, self.reference, self.sampler = spec, reference, sampler
         self.generator_device = wp.device_to_torch(wp.get_device(device))
         self.generator = torch.Generator(device=self.generator_device).manual_seed(seed)
@@ -209,6 +222,9 @@ class GaitEnv(VecEnv):
             torch.cuda.set_stream(wp.stream_to_torch(wp.get_stream(self.sim.device)))
         self.network = network
         self.controller = MuscleNetworkController(self.sim, network, kp_scale=self.config.pd_stiffness_scale)
+        kp, kd = wp.to_torch(self.controller.dof_kp)[6:], wp.to_torch(self.controller.dof_kd)[6:]
+        self._velocity_lead = torch.where(kp > 0, kd / kp.clamp(min=1e-9), torch.zeros_like(kp))
+        """kd / kp of each rotational DoF [s], [D - 6]: the target lead per unit of reference velocity."""
         self.num_envs = num_envs
         self.num_actions = self.msm.dof_count - 6 + 1
         self.control_dt = self.config.substeps * self.sim.config.dt
@@ -547,9 +563,13 @@ class GaitEnv(VecEnv):
     def pd_target_parts(self, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """What :meth:`step` adds up into the PD targets for ``actions`` [A, actions] (:meth:`clip_actions`'s) in
         the agents' current state: the reference pose at their phase [A, 57] (its last 50, the targets' reference
-        part), the policy's residual [A, 50] [rad] and the balance feedback [A, 50] [rad] (0 without)."""
+        part, led by ``reference_velocity_damping``), the policy's residual [A, 50] [rad] and the balance feedback
+        [A, 50] [rad] (0 without)."""
         cfg = self.config
-        reference_q, _ = self._reference_pose()
+        reference_q, reference_qd = self._reference_pose()
+        if cfg.reference_velocity_damping:
+            lead = cfg.reference_velocity_damping * self._velocity_lead * reference_qd[:, 6:]
+            reference_q = torch.cat([reference_q[:, :7], reference_q[:, 7:] + lead], dim=1)
         residual = cfg.residual_scale * actions[:, :-1]
         if not cfg.balance_feedback:
             return reference_q, residual, torch.zeros_like(residual)
