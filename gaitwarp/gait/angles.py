@@ -162,7 +162,7 @@ above the other: from just after toe-off (62 % in the normative band) to 1.5 % b
 
 
 def landing_normative_reference(spec: MusculoskeletonSpec, reference: ReferenceMotion, speed: str = "Free", *,
-                                clearance: float = 0.008, band_margin_deg: float = 1.0, iterations: int = 200
+                                clearance: float = 0.015, band_margin_deg: float = 1.0, iterations: int = 200
                                 ) -> ReferenceMotion:
     """:func:`normative_reference` with its sagittal angles moved inside the band so that each foot lands at
     its own heel strike.
@@ -172,7 +172,8 @@ def landing_normative_reference(spec: MusculoskeletonSpec, reference: ReferenceM
     walk's cycle): a body that tracked it would land early, and its curves, read from that contact, would lag
     the band. Here the hip, knee and ankle angles of the right leg get offsets [deg] per phase, the left leg
     the same half a cycle later (the cycle stays symmetric), that keep the swing foot's lowest corner
-    ``clearance`` [m] above the stance foot's over :data:`LANDING_WINDOW` of its cycle, each offset within the
+    ``clearance`` [m] above the stance foot's over :data:`LANDING_WINDOW` of its cycle (1.5 cm: about a
+    healthy walker's least toe clearance in swing, 1 to 2 cm), each offset within the
     band less ``band_margin_deg``; among those, the offsets with the least sum of squares (relative to the
     band's half-width) and of second differences over the phase. Found by ``iterations`` of Adam on a
     quadratic penalty of the clearance (the foot heights' derivatives by finite differences: each foot's
