@@ -162,7 +162,7 @@ above the other: from just after toe-off (62 % in the normative band) to 1.5 % b
 
 
 def landing_normative_reference(spec: MusculoskeletonSpec, reference: ReferenceMotion, speed: str = "Free", *,
-                                clearance: float = 0.015, band_margin_deg: float = 1.0, iterations: int = 200
+                                clearance: float = 0.015, band_margin_deg: float = 1.0, iterations: int = 400
                                 ) -> ReferenceMotion:
     """:func:`normative_reference` with its sagittal angles moved inside the band so that each foot lands at
     its own heel strike.
@@ -173,7 +173,7 @@ def landing_normative_reference(spec: MusculoskeletonSpec, reference: ReferenceM
     the band. Here the hip, knee and ankle angles of the right leg get offsets [deg] per phase, the left leg
     the same half a cycle later (the cycle stays symmetric), that keep the swing foot's lowest corner
     ``clearance`` [m] above the stance foot's over :data:`LANDING_WINDOW` of its cycle (1.5 cm: about a
-    healthy walker's least toe clearance in swing, 1 to 2 cm), each offset within the
+    healthy walker's least toe clearance in swing, 1.3 cm on average in Winter 1992), each offset within the
     band less ``band_margin_deg``; among those, the offsets with the least sum of squares (relative to the
     band's half-width) and of second differences over the phase. Found by ``iterations`` of Adam on a
     quadratic penalty of the clearance (the foot heights' derivatives by finite differences: each foot's
@@ -222,7 +222,8 @@ def landing_normative_reference(spec: MusculoskeletonSpec, reference: ReferenceM
 
     offset = np.zeros((3, n))
     moment, square = np.zeros_like(offset), np.zeros_like(offset)
-    stiffness = 1.0e5  # of the penalty [1/m^2]: a 1 mm shortfall weighs as much as 1/10 of the half-widths
+    stiffness = 1.0e5  # of the penalty [1/m^2]: a 1 mm shortfall at one phase costs 0.1, offsets of a third of
+    # the half-widths at every phase as much
     for step in range(1, iterations + 1):
         z = lowest(angles(offset))
         dz_right = (z["R"][1:4] - z["R"][0]) / eps  # [3, n]: right foot height per deg of the right leg's angle
@@ -235,9 +236,11 @@ def landing_normative_reference(spec: MusculoskeletonSpec, reference: ReferenceM
         grad += 2.0 * offset / half_width ** 2 / offset.size
         grad += 2.0 * second_difference(second_difference(offset) / half_width ** 2) / offset.size
         moment = 0.9 * moment + 0.1 * grad
-        square = 0.999 * square + 0.001 * grad ** 2
+        # A short memory of the squared gradient: the penalty's, large while the feet are short, would
+        # otherwise shrink the regulariser's steps long after the clearance is met.
+        square = 0.9 * square + 0.1 * grad ** 2
         rate = 0.15 * 0.99 ** (step / 4)  # [deg]
-        offset -= rate * (moment / (1 - 0.9 ** step)) / (np.sqrt(square / (1 - 0.999 ** step)) + 1e-12)
+        offset -= rate * (moment / (1 - 0.9 ** step)) / (np.sqrt(square / (1 - 0.9 ** step)) + 1e-12)
         offset = np.clip(offset, -bound, bound)
     q = angles(offset)[0]
     q[:, 1] -= lowest_foot_height(spec, q)

@@ -567,15 +567,16 @@ class GaitEnv(VecEnv):
         [A, 50] [rad] (0 without)."""
         cfg = self.config
         reference_q, reference_qd = self._reference_pose()
+        residual = cfg.residual_scale * actions[:, :-1]
+        feedback = torch.zeros_like(residual)
+        if cfg.balance_feedback:
+            # The feedback reads the reference pose at the phase, not the led targets.
+            reference_body_q = self._reference_body_q(reference_q) if cfg.stance_ankle_offset == "reference" else None
+            feedback = self.balance.offsets(self.sim.torch("body_q"), self.sim.torch("body_qd"), self.body_mass,
+                                            self.phase, self.target_speed(), self.balance_gains, reference_body_q)
         if cfg.reference_velocity_damping:
             lead = cfg.reference_velocity_damping * self._velocity_lead * reference_qd[:, 6:]
             reference_q = torch.cat([reference_q[:, :7], reference_q[:, 7:] + lead], dim=1)
-        residual = cfg.residual_scale * actions[:, :-1]
-        if not cfg.balance_feedback:
-            return reference_q, residual, torch.zeros_like(residual)
-        reference_body_q = self._reference_body_q(reference_q) if cfg.stance_ankle_offset == "reference" else None
-        feedback = self.balance.offsets(self.sim.torch("body_q"), self.sim.torch("body_qd"), self.body_mass,
-                                        self.phase, self.target_speed(), self.balance_gains, reference_body_q)
         return reference_q, residual, feedback
 
     def step(self, actions: torch.Tensor):
