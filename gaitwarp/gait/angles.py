@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..sim.reference_motion import ReferenceMotion, body_transforms, foot_corners, lowest_foot_height
+from ..sim.reference_motion import ReferenceMotion, lowest_foot_height, side_foot_heights
 from ..sim.spec import MusculoskeletonSpec
 
 NORMATIVE_PATH = Path(__file__).resolve().parents[2] / "assets" / "data" / "normative_schwartz2008.json"
@@ -194,13 +194,11 @@ def landing_normative_reference(spec: MusculoskeletonSpec, reference: ReferenceM
     heel_strike = {"L": reference.heel_strike_phase(spec, "L")}
     heel_strike["R"] = (heel_strike["L"] + 0.5) % 1.0
     cycle = {side: (np.arange(n) / n - heel_strike[side]) % 1.0 for side in ("R", "L")}  # each leg's cycle
-    half_width = np.stack([np.interp(cycle["R"], normative_band(j, speed)[0] / 100.0,
-                                     (normative_band(j, speed)[2] - normative_band(j, speed)[1]) / 2.0, period=1.0)
-                           for j in joints])  # [3, n] on the right leg's phases
+    bands = [normative_band(j, speed) for j in joints]  # (percent, lower, upper) each
+    half_width = np.stack([np.interp(cycle["R"], pct / 100.0, (hi - lo) / 2.0, period=1.0)
+                           for pct, lo, hi in bands])  # [3, n] on the right leg's phases
     bound = half_width - band_margin_deg
     window = {side: (cycle[side] >= LANDING_WINDOW[0]) & (cycle[side] <= LANDING_WINDOW[1]) for side in ("R", "L")}
-    contact = np.flatnonzero(spec.body_contact)
-    feet = {side: [k for k, b in enumerate(contact) if spec.body_name[b].endswith(side)] for side in ("R", "L")}
     eps = 0.01  # [deg]
 
     def angles(offset):
@@ -213,10 +211,6 @@ def landing_normative_reference(spec: MusculoskeletonSpec, reference: ReferenceM
             q[4 + k, :, coords["L"][k]] += radians_per_deg[k, 0] * eps
         return q
 
-    def lowest(q):
-        corners = foot_corners(spec, *body_transforms(spec, q))[..., 1]
-        return {side: corners[..., feet[side], :].min(axis=(-2, -1)) for side in ("R", "L")}
-
     def second_difference(x):
         return np.roll(x, -1, axis=1) - 2.0 * x + np.roll(x, 1, axis=1)
 
@@ -225,7 +219,7 @@ def landing_normative_reference(spec: MusculoskeletonSpec, reference: ReferenceM
     stiffness = 1.0e5  # of the penalty [1/m^2]: a 1 mm shortfall at one phase costs 0.1, offsets of a third of
     # the half-widths at every phase as much
     for step in range(1, iterations + 1):
-        z = lowest(angles(offset))
+        z = side_foot_heights(spec, angles(offset))
         dz_right = (z["R"][1:4] - z["R"][0]) / eps  # [3, n]: right foot height per deg of the right leg's angle
         dz_left = (z["L"][4:7] - z["L"][0]) / eps
         short_right = np.maximum(0.0, clearance - (z["R"][0] - z["L"][0])) * window["R"]

@@ -19,7 +19,7 @@ import dataclasses
 
 import numpy as np
 
-from ..sim.reference_motion import body_transforms, foot_corners
+from ..sim.reference_motion import side_foot_heights
 from ..sim.rotations import quat_rotate
 from ..sim.spec import MusculoskeletonSpec
 from .angles import phase_binned_angles
@@ -78,10 +78,8 @@ def foot_heights(spec: MusculoskeletonSpec, joint_q: np.ndarray) -> dict[str, np
     joint_q = np.asarray(joint_q, dtype=np.float64)
     if joint_q.ndim != 2:
         raise ValueError(f"joint_q must be [frames, coordinates], got shape {joint_q.shape}")
-    corners = foot_corners(spec, *body_transforms(spec, joint_q))[..., 1].min(-1)
-    feet = [spec.body_name[b] for b in np.flatnonzero(spec.body_contact)]
-    return {side: corners[:, [k for k, name in enumerate(feet) if name.endswith(s)]].min(1)
-            for side, s in (("left", "L"), ("right", "R"))}
+    heights = side_foot_heights(spec, joint_q)
+    return {"left": heights["L"], "right": heights["R"]}
 
 
 def initial_contacts(foot_height: np.ndarray, frame_rate: float, *, contact_height: float = 0.002,

@@ -200,10 +200,11 @@ class GaitEnv(VecEnv):
         if self.config.reference_holding_ratio < 0.0:
             raise ValueError(f"GaitEnvConfig.reference_holding_ratio must be >= 0 (0: the reference unbent), got "
                              f"{self.config.reference_holding_ratio}")
-        if self.config.reference_sagittal == "normative":
-            reference = normative_reference(spec, reference)
-        elif self.config.reference_sagittal == "normative_landing":
-            reference = landing_normative_reference(spec, reference)
+        sagittal = {"normative": normative_reference, "normative_landing": landing_normative_reference}
+        if self.config.reference_sagittal in sagittal:
+            # Made once per given reference: evaluations build several environments on one.
+            make = sagittal[self.config.reference_sagittal]
+            reference = reference.derived(self.config.reference_sagittal, lambda: make(spec, reference))
         self.spec, self.reference, self.sampler = spec, reference, sampler
         self.generator_device = wp.device_to_torch(wp.get_device(device))
         self.generator = torch.Generator(device=self.generator_device).manual_seed(seed)

@@ -208,6 +208,15 @@ def foot_corners(spec: MusculoskeletonSpec, body_rot: np.ndarray, body_pos: np.n
     return body_pos[..., feet, None, :] + np.einsum("...fij,fkj->...fki", body_rot[..., feet, :, :], local)
 
 
+def side_foot_heights(spec: MusculoskeletonSpec, joint_q: np.ndarray) -> dict[str, np.ndarray]:
+    """``"L"`` / ``"R"`` -> height [m] of that side's lowest foot-box corner (its contact bodies) for joint
+    coordinates [..., C], [...]."""
+    corners = foot_corners(spec, *body_transforms(spec, joint_q))[..., 1].min(-1)  # [..., feet]
+    names = [spec.body_name[b] for b in np.flatnonzero(spec.body_contact)]
+    return {side: corners[..., [k for k, name in enumerate(names) if name.endswith(side)]].min(-1)
+            for side in ("L", "R")}
+
+
 def lowest_foot_height(spec: MusculoskeletonSpec, joint_q: np.ndarray) -> np.ndarray:
     """Height [m] of the lowest foot-box corner for joint coordinates [..., C], [...]."""
     return foot_corners(spec, *body_transforms(spec, joint_q))[..., 1].min(axis=(-2, -1))
@@ -720,6 +729,14 @@ class ReferenceMotion:
         return dataclasses.replace(self, joint_q=q, joint_qd=_cycle_velocities(spec, q, self.stride_length,
                                                                                  self.cycle_duration_ref),
                                    report=report, _cache={})
+
+    def derived(self, key: str, make) -> ReferenceMotion:
+        """The cycle ``make()`` derives from this one (e.g. its normative version), made once per ``key`` and
+        kept with this cycle: environments built on one reference share it."""
+        key = ("derived", key)
+        if key not in self._cache:
+            self._cache[key] = make()
+        return self._cache[key]
 
     # --- timing and speed --------------------------------------------------------------------------------
     def heel_strike_phase(self, spec: MusculoskeletonSpec, side: str, samples: int = 200) -> float:
