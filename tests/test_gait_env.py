@@ -94,10 +94,11 @@ def test_stance_ankle_feedback_scales_the_ankle_gains_only(spec, reference):
 def test_reference_velocity_damping_damps_toward_the_reference_velocity(spec, reference):
     """tau_des = kp (q_target - q) - kd (qd - share x qd_reference): at the reference's own pose and velocity,
     with no residual, share 1 asks for no torque at all, share 0 for the damping -kd qd_reference, share 0.5
-    for half of it; a share outside [0, 1] is named."""
+    for half of it; on the knees only, share 1 asks for none at the knees and the full damping elsewhere; a share
+    outside [0, 1] and an unknown joint set are named."""
     torques = {}
-    for share in (0.0, 0.5, 1.0):
-        env = _env(spec, reference, reference_velocity_damping=share)
+    for share, joints in ((0.0, "all"), (0.5, "all"), (1.0, "all"), (1.0, "knees")):
+        env = _env(spec, reference, reference_velocity_damping=share, reference_velocity_damping_joints=joints)
         env.reset()
         q, qd = env._reference_pose()
         env.sim.reset(None, joint_q=q, joint_qd=qd)
@@ -105,7 +106,7 @@ def test_reference_velocity_damping_damps_toward_the_reference_velocity(spec, re
         reference_q, residual, feedback = env.pd_target_parts(torch.zeros(3, env.num_actions))
         wp.to_torch(env.controller.target_q).copy_(reference_q[:, 7:] + residual + feedback)
         env.controller.eval_network_input(env.sim)
-        torques[share] = wp.to_torch(env.controller.desired_torque).clone()
+        torques[share if joints == "all" else joints] = wp.to_torch(env.controller.desired_torque).clone()
         kd = wp.to_torch(env.controller.dof_kd)[6:]
     knee = 3  # TibiaR's DoF among the rotational ones (coordinate 10: FemurR's three come first)
     assert float(qd[:, 6:].abs().max()) > 1.0  # [rad/s]: the cycle moves
@@ -113,8 +114,15 @@ def test_reference_velocity_damping_damps_toward_the_reference_velocity(spec, re
     torch.testing.assert_close(torques[0.0], -kd * qd[:, 6:], atol=1e-3, rtol=1e-4)
     torch.testing.assert_close(torques[0.5], 0.5 * torques[0.0], atol=1e-3, rtol=1e-4)
     assert float(torques[0.0][:, knee].abs().max()) > 1.0  # [N m]: the lag the option removes
+    knees = torch.zeros(torques[0.0].shape[1], dtype=torch.bool)
+    knees[[knee, sagittal_coordinates(spec, "L")["knee"] - 7]] = True
+    torch.testing.assert_close(torques["knees"][:, knees], torch.zeros_like(torques[0.0][:, knees]),
+                               atol=1e-3, rtol=0)
+    torch.testing.assert_close(torques["knees"][:, ~knees], torques[0.0][:, ~knees], atol=1e-3, rtol=1e-4)
     with pytest.raises(ValueError, match=r"reference_velocity_damping must be in \[0, 1\], got 1.5"):
         _env(spec, reference, reference_velocity_damping=1.5)
+    with pytest.raises(ValueError, match=r"reference_velocity_damping_joints: 'hips' is not one of"):
+        _env(spec, reference, reference_velocity_damping_joints="hips")
 
 
 def test_normative_reference_option_tracks_the_normative_cycle(spec, reference):

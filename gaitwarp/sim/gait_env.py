@@ -44,6 +44,7 @@ HEAD_BODY = "Head"
 REFERENCE_SAGITTAL = ("bvh", "normative", "normative_landing")
 """Values of :attr:`GaitEnvConfig.reference_sagittal`."""
 STANCE_ANKLE_OFFSETS = ("raw", "reference")
+VELOCITY_DAMPING_JOINTS = ("all", "knees")
 """Values of :attr:`GaitEnvConfig.stance_ankle_offset`."""
 HOLDING_OFFSETS = tuple(0.1 * k for k in range(-8, 9))
 """Candidate offsets [rad] of :attr:`GaitEnvConfig.reference_holding_ratio`: -0.8 to 0.8 in 0.1 steps."""
@@ -82,6 +83,11 @@ class GaitEnvConfig:
     (:meth:`GaitEnv.pd_target_parts`). 0: damping toward rest, as Generative GaitNet, which makes a joint
     lag a moving target by (kd / kp) x its velocity, sqrt(2 / kp) = 0.08 s (7 % of the cycle) at the knee's
     kp of 300 N m/rad (reports/policy_training.md, Session 42)."""
+    reference_velocity_damping_joints: str = "all"
+    """Which joints ``reference_velocity_damping`` applies to: ``"all"`` rotational DoFs, or the two
+    ``"knees"`` only. The shipped policy's hip and ankle follow the normative band from initial contact while its
+    knee flexes and extends about 4 % of the cycle late; leading every joint also brings the feet down
+    earlier, which moves the contacts the band is read from (Session 42)."""
     stance_ankle_offset: str = "raw"
     """What the stance-ankle feedback reads: ``"raw"``, the centre of mass's forward offset from the stance
     ankle (SIMBICON's quantity), or ``"reference"``, that offset less the reference pose's at the agent's phase,
@@ -194,6 +200,9 @@ class GaitEnv(VecEnv):
         if not 0.0 <= self.config.curriculum_top_share <= 1.0:
             raise ValueError(f"GaitEnvConfig.curriculum_top_share must be in [0, 1], got "
                              f"{self.config.curriculum_top_share}")
+        if self.config.reference_velocity_damping_joints not in VELOCITY_DAMPING_JOINTS:
+            raise ValueError(f"GaitEnvConfig.reference_velocity_damping_joints: "
+                             f"{self.config.reference_velocity_damping_joints!r} is not one of {VELOCITY_DAMPING_JOINTS}")
         if not 0.0 <= self.config.reference_velocity_damping <= 1.0:
             raise ValueError(f"GaitEnvConfig.reference_velocity_damping must be in [0, 1], got "
                              f"{self.config.reference_velocity_damping}")
@@ -224,8 +233,13 @@ class GaitEnv(VecEnv):
         self.network = network
         self.controller = MuscleNetworkController(self.sim, network, kp_scale=self.config.pd_stiffness_scale)
         kp, kd = wp.to_torch(self.controller.dof_kp)[6:], wp.to_torch(self.controller.dof_kd)[6:]
-        self._velocity_lead = torch.where(kp > 0, kd / kp.clamp(min=1e-9), torch.zeros_like(kp))
-        """kd / kp of each rotational DoF [s], [D - 6]: the target lead per unit of reference velocity."""
+        led = kp > 0
+        if self.config.reference_velocity_damping_joints == "knees":
+            led = torch.zeros_like(led)
+            led[[sagittal_coordinates(spec, side)["knee"] - 7 for side in ("R", "L")]] = True
+        self._velocity_lead = torch.where(led, kd / kp.clamp(min=1e-9), torch.zeros_like(kp))
+        """kd / kp of each led rotational DoF [s], 0 elsewhere, [D - 6]: the target lead per unit of reference
+        velocity."""
         self.num_envs = num_envs
         self.num_actions = self.msm.dof_count - 6 + 1
         self.control_dt = self.config.substeps * self.sim.config.dt
