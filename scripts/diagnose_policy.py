@@ -26,9 +26,10 @@ where it binds most, ``<name>_residuals_at_clip_top_dofs``). ``--env KEY=VALUE``
 residuals with that :class:`GaitEnvConfig` option instead of the policy's own (e.g.
 ``--env balance_feedback=1``, ``--env stance_ankle_feedback=0``; ``--env reference_sagittal=bvh`` runs the ideal
 PD tracking on that cycle too); the replay of the training's episodes keeps the policy's own. For the healthy
-bodies it splits the right ankle's PD target into the reference cycle's angle, the policy's residual and the
-balance feedback, with the ankle's own angle, by tenths of the cycle from the right heel strike
-(``right_ankle_deg_by_cycle_tenth``, clinical dorsiflexion). It also counts, per hidden layer of the policy's
+bodies it splits the right hip's, knee's and ankle's PD targets into the reference cycle's angle, the policy's
+residual and the balance feedback, with the joint's own angle, by twentieths of the cycle from the right heel
+strike on the reference's phase (``right_leg_deg_by_cycle_twentieth``, clinical degrees: whether a joint lags
+its target or the target itself is late). It also counts, per hidden layer of the policy's
 and the value's MLP, the share of units live on the healthy bodies' start observations (``policy_live_units``,
 :meth:`ActorCritic.live_units`): a layer at 0 leaves actions that do not depend on the state (Session 36 of
 reports/policy_training.md). Prints one JSON object.
@@ -75,18 +76,20 @@ def fall_directions(offset: torch.Tensor, fell: torch.Tensor) -> dict[str, int]:
             "sideways": int((fell & ~forward).sum()), "upright": int((~fell).sum())}
 
 
-ANKLE_PARTS = ("reference", "residual", "feedback", "actual")
-"""The right ankle's PD target is reference + residual + feedback; ``actual`` is its angle (all clinical deg)."""
+LEG_PARTS = ("reference", "residual", "feedback", "actual")
+"""A joint's PD target is reference + residual + feedback; ``actual`` is its angle (all clinical deg)."""
 
 
-def right_ankle_parts(env, actions: torch.Tensor) -> torch.Tensor:
-    """The right ankle's target parts (``GaitEnv.pd_target_parts``) and angle (:data:`ANKLE_PARTS`, clinical
-    dorsiflexion [deg]) before the control step that takes ``actions`` [A, actions], [A, 4]."""
-    column = sagittal_coordinates(env.spec, "R")["ankle"]
+def right_leg_parts(env, actions: torch.Tensor) -> torch.Tensor:
+    """The right hip's, knee's and ankle's (:data:`SAGITTAL`'s order) target parts (``GaitEnv.pd_target_parts``)
+    and angles (:data:`LEG_PARTS`, clinical [deg]) before the control step that takes ``actions`` [A, actions],
+    [A, 3, 4]."""
+    columns = sagittal_coordinates(env.spec, "R")
     reference_q, residual, feedback = env.pd_target_parts(env.clip_actions(actions))
-    parts = torch.stack([reference_q[:, column], residual[:, column - 7], feedback[:, column - 7],
-                         env.sim.torch("joint_q")[:, column]], 1)
-    return SAGITTAL["ankle"][1] * torch.rad2deg(parts)
+    q = env.sim.torch("joint_q")
+    return torch.stack([SAGITTAL[joint][1] * torch.rad2deg(torch.stack(
+        [reference_q[:, c], residual[:, c - 7], feedback[:, c - 7], q[:, c]], 1))
+        for joint, c in ((joint, columns[joint]) for joint in SAGITTAL)], 1)
 
 
 def passive_torque_summary(torque: torch.Tensor, names: list[str]) -> dict:
@@ -101,20 +104,20 @@ def passive_torque_summary(torque: torch.Tensor, names: list[str]) -> dict:
             "largest_dofs_Nm": {names[int(d)]: round(float(mean[d]), 1) for d in top}}
 
 
-def upright_steps(env, act, steps: int, ankle_bins: int = 0
+def upright_steps(env, act, steps: int, leg_bins: int = 0
                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, dict[str, int], dict | None, torch.Tensor]:
     """Control steps each agent stays up before its first fall [A], the mean |action| per action dimension
     over the agents still up after the step [actions], the share of those actions at ``action_clip`` or beyond
     (the env clips them there) [actions], :func:`fall_directions` of the first falls, with
-    ``ankle_bins`` > 0 the right ankle's :func:`right_ankle_parts` averaged over those agents in that many bins
-    of the cycle from the right heel strike ({part: [bins]}, NaN where no sample fell; else None), and the
+    ``leg_bins`` > 0 the right leg's :func:`right_leg_parts` averaged over those agents in that many bins of
+    the cycle from the right heel strike ({joint: {part: [bins]}}, NaN where no sample fell; else None), and the
     passive muscle torque J^T P at the start pose [N m], [A, D]."""
     magnitude = torch.zeros(env.num_actions, device=env.device)
     at_clip = torch.zeros(env.num_actions, device=env.device)
     samples = torch.zeros((), device=env.device)
-    if ankle_bins:
-        ankle_sum = torch.zeros((ankle_bins, len(ANKLE_PARTS)), device=env.device)
-        ankle_count = torch.zeros(ankle_bins, device=env.device)
+    if leg_bins:
+        leg_sum = torch.zeros((leg_bins, len(SAGITTAL), len(LEG_PARTS)), device=env.device)
+        leg_count = torch.zeros(leg_bins, device=env.device)
         heel_strike = env.reference.heel_strike_phase(env.spec, "R")
     obs = env.reset()
     start_passive = env.sim.torch("jtp").clone()  # the reset evaluated J^T P in the start poses
@@ -124,28 +127,29 @@ def upright_steps(env, act, steps: int, ankle_bins: int = 0
 
     def act_and_keep(obs):
         last["actions"] = act(obs)
-        if ankle_bins:
-            last["ankle"] = right_ankle_parts(env, last["actions"])
-            last["bin"] = (((env.phase - heel_strike) % 1.0) * ankle_bins).long().clamp(max=ankle_bins - 1)
+        if leg_bins:
+            last["leg"] = right_leg_parts(env, last["actions"])
+            last["bin"] = (((env.phase - heel_strike) % 1.0) * leg_bins).long().clamp(max=leg_bins - 1)
         return last["actions"]
 
     def accumulate(up: torch.Tensor) -> None:
         magnitude.add_((last["actions"].abs() * up[:, None]).sum(0))
         at_clip.add_(((last["actions"].abs() >= env.config.action_clip) & up[:, None]).sum(0))
         samples.add_(up.sum())
-        if ankle_bins:
-            ankle_sum.index_add_(0, last["bin"], last["ankle"] * up[:, None])
-            ankle_count.index_add_(0, last["bin"], up.float())
+        if leg_bins:
+            leg_sum.index_add_(0, last["bin"], last["leg"] * up[:, None, None])
+            leg_count.index_add_(0, last["bin"], up.float())
         # A fallen agent has restarted by now: keep the offset of its last step upright.
         last["offset"] = torch.where(up[:, None], head_offset_from_ankles(body_q, head, ankles), last["offset"])
 
     count = steps_to_first_fall(env, obs, act_and_keep, steps, accumulate)
-    ankle = None
-    if ankle_bins:
-        mean = ankle_sum / ankle_count[:, None]  # 0 / 0: NaN, a bin no upright agent reached
-        ankle = {part: [round(float(x), 2) for x in mean[:, k]] for k, part in enumerate(ANKLE_PARTS)}
+    leg = None
+    if leg_bins:
+        mean = leg_sum / leg_count[:, None, None]  # 0 / 0: NaN, a bin no upright agent reached
+        leg = {joint: {part: [round(float(x), 2) for x in mean[:, j, k]] for k, part in enumerate(LEG_PARTS)}
+               for j, joint in enumerate(SAGITTAL)}
     upright = samples.clamp(min=1)
-    return (count, magnitude / upright, at_clip / upright, fall_directions(last["offset"], count < steps), ankle,
+    return (count, magnitude / upright, at_clip / upright, fall_directions(last["offset"], count < steps), leg,
             start_passive)
 
 
@@ -215,9 +219,9 @@ def main(argv=None):
         steps = int(round(args.seconds / env.control_dt))
         act = policy.act_inference if name != "zero_residuals" else (lambda obs: torch.zeros(
             (obs.shape[0], env.num_actions), device=obs.device))
-        # The ankle split of the policy's own rollout only: it costs a feedback evaluation per step.
-        count, magnitude, clipped, directions, ankle, passive = upright_steps(
-            env, act, steps, ankle_bins=10 if name == "policy" else 0)
+        # The leg's split of the policy's own rollout only: it costs a feedback evaluation per step.
+        count, magnitude, clipped, directions, leg, passive = upright_steps(
+            env, act, steps, leg_bins=20 if name == "policy" else 0)
         # The joints' residuals: the last action speeds up the phase instead.
         magnitude, clipped = magnitude[:-1], clipped[:-1]
         report[f"{name}_mean_upright_s"] = float(count.float().mean()) * env.control_dt
@@ -231,7 +235,7 @@ def main(argv=None):
             report["mean_abs_action"] = float(magnitude.mean())
             report["max_mean_abs_action"] = float(magnitude.max())
             report["mean_abs_residual_rad"] = float(magnitude.mean()) * env.config.residual_scale
-            report["right_ankle_deg_by_cycle_tenth"] = ankle
+            report["right_leg_deg_by_cycle_twentieth"] = leg
             actor, critic = policy.live_units(env.reset())
             report["policy_live_units"] = {"actor": [round(x, 3) for x in actor.tolist()],
                                            "critic": [round(x, 3) for x in critic.tolist()]}

@@ -252,15 +252,18 @@ def test_diagnose_policy_compares_the_shipped_policy_with_zero_residuals(capsys)
     passive = {name: report[f"{name}_start_passive_torque"]["mean_largest_Nm"] for name in ["policy", *full_range]}
     assert passive["full_range_muscle_length_only"] > 10.0 * passive["policy"] > 0.0
     assert len(report["policy_start_passive_torque"]["largest_dofs_Nm"]) == 3
-    ankle = report["right_ankle_deg_by_cycle_tenth"]
-    assert set(ankle) == {"reference", "residual", "feedback", "actual"} and all(len(v) == 10 for v in ankle.values())
+    leg = report["right_leg_deg_by_cycle_twentieth"]
+    assert set(leg) == {"hip", "knee", "ankle"}
+    for parts in leg.values():
+        assert set(parts) == {"reference", "residual", "feedback", "actual"} and all(len(v) == 20 for v in parts.values())
     assert 0.0 <= report["training_episodes_falls_per_agent_s"] <= 30.0  # at most every agent every step
     residual_scale = load_checkpoint(str(cli.SHIPPED_POLICY))["env_config"]["residual_scale"]
     assert report["mean_abs_residual_rad"] == pytest.approx(residual_scale * report["mean_abs_action"])
 
 
-def test_right_ankle_parts_add_up_to_the_target_the_step_sets():
-    """reference + residual + feedback of diagnose_policy's ankle split is the PD target GaitEnv.step sets."""
+def test_right_leg_parts_add_up_to_the_targets_the_step_sets():
+    """reference + residual + feedback of diagnose_policy's split of the right hip, knee and ankle is the PD
+    target GaitEnv.step sets, and ``actual`` the joint's angle before the step."""
     import math
 
     import warp as wp
@@ -283,12 +286,17 @@ def test_right_ankle_parts_add_up_to_the_target_the_step_sets():
     obs = env.reset()
     with torch.no_grad():
         actions = policy.act_inference(obs)
-    parts = module.right_ankle_parts(env, actions)
+    parts = module.right_leg_parts(env, actions)
+    q = env.sim.torch("joint_q").clone()
     env.step(actions)
-    column = sagittal_coordinates(spec, "R")["ankle"] - 7
-    target = SAGITTAL["ankle"][1] * torch.rad2deg(wp.to_torch(env.controller.target_q)[:, column])
-    torch.testing.assert_close(parts[:, :3].sum(1), target, atol=1e-3, rtol=0)
-    assert float(parts[:, 2].abs().max()) > 0.1 and float(parts[:, 2].abs().max()) <= math.degrees(0.6) + 1e-3
+    assert parts.shape == (2, 3, 4)
+    for j, (joint, column) in enumerate((joint, sagittal_coordinates(spec, "R")[joint]) for joint in SAGITTAL):
+        sign = SAGITTAL[joint][1]
+        target = sign * torch.rad2deg(wp.to_torch(env.controller.target_q)[:, column - 7])
+        torch.testing.assert_close(parts[:, j, :3].sum(1), target, atol=1e-3, rtol=0)
+        torch.testing.assert_close(parts[:, j, 3], sign * torch.rad2deg(q[:, column]), atol=1e-4, rtol=0)
+    ankle_feedback = parts[:, 2, 2].abs().max()
+    assert float(ankle_feedback) > 0.1 and float(ankle_feedback) <= math.degrees(0.6) + 1e-3
 
 
 def test_fall_directions_reads_the_head_offset_of_fallen_agents():
