@@ -29,7 +29,8 @@ PD tracking on that cycle too); the replay of the training's episodes keeps the 
 bodies it splits the right hip's, knee's and ankle's PD targets into the reference cycle's angle, the policy's
 residual and the balance feedback, with the joint's own angle, by twentieths of the cycle from the right heel
 strike on the reference's phase (``right_leg_deg_by_cycle_twentieth``, clinical degrees: whether a joint lags
-its target or the target itself is late). It also counts, per hidden layer of the policy's
+its target or the target itself is late), and the torque the PD asks of each of those joints against the one its
+muscles give (``right_leg_torque_Nm_by_cycle_twentieth``, in the same clinical sense: whether the muscles deliver). It also counts, per hidden layer of the policy's
 and the value's MLP, the share of units live on the healthy bodies' start observations (``policy_live_units``,
 :meth:`ActorCritic.live_units`): a layer at 0 leaves actions that do not depend on the state (Session 36 of
 reports/policy_training.md). Prints one JSON object.
@@ -92,6 +93,20 @@ def right_leg_parts(env, actions: torch.Tensor) -> torch.Tensor:
         for joint, c in ((joint, columns[joint]) for joint in SAGITTAL)], 1)
 
 
+LEG_TORQUES = ("desired", "muscles")
+"""tau_des, the torque the PD asks for, and J^T tension, the one the muscles give, at a joint [N m]."""
+
+
+def right_leg_torques(env) -> torch.Tensor:
+    """The right hip's, knee's and ankle's :data:`LEG_TORQUES` at the last substep [N m], signed as their clinical
+    angles (flexion, knee flexion, dorsiflexion positive), [A, 3, 2]."""
+    columns = sagittal_coordinates(env.spec, "R")
+    desired, muscles = wp.to_torch(env.controller.desired_torque), env.sim.torch("joint_f")
+    # desired_torque skips the root's 6 DoFs, joint_f has them; coordinate c is rotational DoF c - 7.
+    return torch.stack([SAGITTAL[joint][1] * torch.stack([desired[:, c - 7], muscles[:, c - 1]], 1)
+                        for joint, c in ((joint, columns[joint]) for joint in SAGITTAL)], 1)
+
+
 def passive_torque_summary(torque: torch.Tensor, names: list[str]) -> dict:
     """Passive muscle torque J^T P [N m] of agents [A, D] in a pose: the mean over agents of its largest
     magnitude over the joints' DoFs (``names``, ``MusculoskeletonSpec.joint_dof_names``), and the three DoFs of
@@ -109,14 +124,15 @@ def upright_steps(env, act, steps: int, leg_bins: int = 0
     """Control steps each agent stays up before its first fall [A], the mean |action| per action dimension
     over the agents still up after the step [actions], the share of those actions at ``action_clip`` or beyond
     (the env clips them there) [actions], :func:`fall_directions` of the first falls, with
-    ``leg_bins`` > 0 the right leg's :func:`right_leg_parts` averaged over those agents in that many bins of
-    the cycle from the right heel strike ({joint: {part: [bins]}}, NaN where no sample fell; else None), and the
+    ``leg_bins`` > 0 the right leg's :func:`right_leg_parts` before each step and :func:`right_leg_torques` of
+    the step, averaged over those agents in that many bins of the cycle from the right heel strike ({joint:
+    {part or torque: [bins]}}, NaN where no sample fell; else None), and the
     passive muscle torque J^T P at the start pose [N m], [A, D]."""
     magnitude = torch.zeros(env.num_actions, device=env.device)
     at_clip = torch.zeros(env.num_actions, device=env.device)
     samples = torch.zeros((), device=env.device)
     if leg_bins:
-        leg_sum = torch.zeros((leg_bins, len(SAGITTAL), len(LEG_PARTS)), device=env.device)
+        leg_sum = torch.zeros((leg_bins, len(SAGITTAL), len(LEG_PARTS) + len(LEG_TORQUES)), device=env.device)
         leg_count = torch.zeros(leg_bins, device=env.device)
         heel_strike = env.reference.heel_strike_phase(env.spec, "R")
     obs = env.reset()
@@ -137,7 +153,8 @@ def upright_steps(env, act, steps: int, leg_bins: int = 0
         at_clip.add_(((last["actions"].abs() >= env.config.action_clip) & up[:, None]).sum(0))
         samples.add_(up.sum())
         if leg_bins:
-            leg_sum.index_add_(0, last["bin"], last["leg"] * up[:, None, None])
+            leg = torch.cat([last["leg"], right_leg_torques(env)], 2)
+            leg_sum.index_add_(0, last["bin"], leg * up[:, None, None])
             leg_count.index_add_(0, last["bin"], up.float())
         # A fallen agent has restarted by now: keep the offset of its last step upright.
         last["offset"] = torch.where(up[:, None], head_offset_from_ankles(body_q, head, ankles), last["offset"])
@@ -146,8 +163,8 @@ def upright_steps(env, act, steps: int, leg_bins: int = 0
     leg = None
     if leg_bins:
         mean = leg_sum / leg_count[:, None, None]  # 0 / 0: NaN, a bin no upright agent reached
-        leg = {joint: {part: [round(float(x), 2) for x in mean[:, j, k]] for k, part in enumerate(LEG_PARTS)}
-               for j, joint in enumerate(SAGITTAL)}
+        leg = {joint: {part: [round(float(x), 2) for x in mean[:, j, k]]
+                       for k, part in enumerate(LEG_PARTS + LEG_TORQUES)} for j, joint in enumerate(SAGITTAL)}
     upright = samples.clamp(min=1)
     return (count, magnitude / upright, at_clip / upright, fall_directions(last["offset"], count < steps), leg,
             start_passive)
@@ -235,7 +252,10 @@ def main(argv=None):
             report["mean_abs_action"] = float(magnitude.mean())
             report["max_mean_abs_action"] = float(magnitude.max())
             report["mean_abs_residual_rad"] = float(magnitude.mean()) * env.config.residual_scale
-            report["right_leg_deg_by_cycle_twentieth"] = leg
+            report["right_leg_deg_by_cycle_twentieth"] = {
+                joint: {part: parts[part] for part in LEG_PARTS} for joint, parts in leg.items()}
+            report["right_leg_torque_Nm_by_cycle_twentieth"] = {
+                joint: {torque: parts[torque] for torque in LEG_TORQUES} for joint, parts in leg.items()}
             actor, critic = policy.live_units(env.reset())
             report["policy_live_units"] = {"actor": [round(x, 3) for x in actor.tolist()],
                                            "critic": [round(x, 3) for x in critic.tolist()]}

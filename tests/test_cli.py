@@ -256,6 +256,10 @@ def test_diagnose_policy_compares_the_shipped_policy_with_zero_residuals(capsys)
     assert set(leg) == {"hip", "knee", "ankle"}
     for parts in leg.values():
         assert set(parts) == {"reference", "residual", "feedback", "actual"} and all(len(v) == 20 for v in parts.values())
+    torque = report["right_leg_torque_Nm_by_cycle_twentieth"]
+    assert set(torque) == {"hip", "knee", "ankle"}
+    for parts in torque.values():
+        assert set(parts) == {"desired", "muscles"} and all(len(v) == 20 for v in parts.values())
     assert 0.0 <= report["training_episodes_falls_per_agent_s"] <= 30.0  # at most every agent every step
     residual_scale = load_checkpoint(str(cli.SHIPPED_POLICY))["env_config"]["residual_scale"]
     assert report["mean_abs_residual_rad"] == pytest.approx(residual_scale * report["mean_abs_action"])
@@ -295,6 +299,21 @@ def test_right_leg_parts_add_up_to_the_targets_the_step_sets():
         target = sign * torch.rad2deg(wp.to_torch(env.controller.target_q)[:, column - 7])
         torch.testing.assert_close(parts[:, j, :3].sum(1), target, atol=1e-3, rtol=0)
         torch.testing.assert_close(parts[:, j, 3], sign * torch.rad2deg(q[:, column]), atol=1e-4, rtol=0)
+    # The torques of that step: tau_des as the controller holds it, the muscles' J^T A a + J^T P at its last substep.
+    torques = module.right_leg_torques(env)
+    assert torques.shape == (2, 3, 2)
+    # J^T A a + J^T P entry by entry (each entry: one muscle's active torque per unit activation about one DoF).
+    # The step ends by restarting its fallen agents, which re-evaluates every agent's muscles in the state after
+    # the last substep, so J^T A and J^T P are one substep (2 ms) newer than the applied torque: close, not equal.
+    entries = env.sim.msm.muscles
+    entry_muscle, entry_dof = (torch.as_tensor(a.numpy()).long() for a in (entries.entry_muscle, entries.entry_dof))
+    muscles = env.sim.torch("jtp").clone()
+    muscles.index_add_(1, entry_dof, env.sim.torch("jta") * env.sim.torch("activation")[:, entry_muscle])
+    for j, (joint, column) in enumerate((joint, sagittal_coordinates(spec, "R")[joint]) for joint in SAGITTAL):
+        sign = SAGITTAL[joint][1]
+        torch.testing.assert_close(torques[:, j, 0], sign * wp.to_torch(env.controller.desired_torque)[:, column - 7])
+        torch.testing.assert_close(torques[:, j, 1], sign * muscles[:, column - 1], atol=3.0, rtol=0.05)
+    assert float(torques.abs().max()) > 1.0  # [N m]: a walking step asks something of these joints
     ankle_feedback = parts[:, 2, 2].abs().max()
     assert float(ankle_feedback) > 0.1 and float(ankle_feedback) <= math.degrees(0.6) + 1e-3
 

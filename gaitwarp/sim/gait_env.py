@@ -815,7 +815,6 @@ def steps_to_first_fall(env: GaitEnv, obs: torch.Tensor, act, steps: int, on_ste
     return count
 
 
-
 def ideal_pd_steps_to_first_fall(spec: MusculoskeletonSpec, reference: ReferenceMotion, phase: torch.Tensor, steps: int,
                                  *, device: str | None = None, balance_gains: torch.Tensor | None = None) -> torch.Tensor:
     """The muscles' yardstick: healthy agents started at ``phase`` [A] of the reference cycle whose joints track
