@@ -125,6 +125,19 @@ def test_reference_velocity_damping_damps_toward_the_reference_velocity(spec, re
         _env(spec, reference, reference_velocity_damping_joints="hips")
 
 
+def test_muscle_refinement_option_refines_the_network_in_the_step(spec, reference):
+    """muscle_refinement_steps gives the env's controller that many refinement steps after its network, the
+    default none; a negative count is named."""
+    assert _env(spec, reference).controller.refinement is None
+    env = _env(spec, reference, muscle_refinement_steps=5)
+    assert len(env.controller.refinement.momentum) == 5
+    env.reset()
+    obs, *_ = env.step(torch.zeros(3, env.num_actions))
+    assert bool(torch.isfinite(obs).all())
+    with pytest.raises(ValueError, match=r"muscle_refinement_steps must be >= 0 \(0: none\), got -1"):
+        _env(spec, reference, muscle_refinement_steps=-1)
+
+
 def test_normative_reference_option_tracks_the_normative_cycle(spec, reference):
     """``reference_sagittal="normative"``: the env's cycle (its targets, rewards and resets) is the normative
     version of the walk it was given; the reward is maximal on it; an unknown value names the valid ones."""

@@ -147,3 +147,78 @@ def test_reachable_bounds_are_attained_and_the_buffer_clips_to_them(spec):
     torch.testing.assert_close(stored[0, N:][positive], high[0][positive])
     torch.testing.assert_close(stored[1, N:], rows[1, N:])
     torch.testing.assert_close(stored[:, :N], rows[:, :N])
+
+
+def _real_rows(spec, agents: int, seed: int):
+    """Network input rows of a real model in varied poses, with PD targets the muscles can and cannot meet."""
+    sim = Simulator(build_model(spec, agents, device="cpu"))
+    torch.manual_seed(seed)
+    net = MuscleCoordinationNetwork(network_input_size(sim.msm.moment_arm_layout), spec.muscle_count, hidden=(32,))
+    ctl = MuscleNetworkController(sim, net)
+    gen = torch.Generator().manual_seed(seed)
+    sim.torch("joint_q")[:, 7:] = 0.3 * (2 * torch.rand(sim.torch("joint_q")[:, 7:].shape, generator=gen) - 1)
+    import newton
+
+    newton.eval_fk(sim.model, sim.state.joint_q, sim.state.joint_qd, sim.state)
+    sim.eval_muscles()
+    sim.eval_jacobians()
+    wp.to_torch(ctl.target_q).copy_(0.3 * (2 * torch.rand(tuple(ctl.target_q.shape), generator=gen) - 1))
+    ctl.eval_network_input(sim)
+    return sim, net, wp.to_torch(ctl.network_input).clone()
+
+
+def test_activation_refinement_reaches_the_bounded_least_squares_optimum(spec):
+    """FISTA on ||J^T A a - (tau_des - J^T P)||^2 over a in [0, 1]: 30 steps from the network's activations lower
+    the torque error, and many steps meet the optimum's KKT conditions (the gradient >= 0 where a = 0, <= 0 where
+    a = 1, 0 between), checked with the gradient rebuilt from a dense J^T A."""
+    from gaitwarp.learn.muscle_training import muscle_torque_error
+    from gaitwarp.sim.muscle_control import ActivationRefinement
+
+    sim, net, x = _real_rows(spec, 3, seed=6)
+    lay = sim.msm.moment_arm_layout
+    muscle, dof = torch.as_tensor(lay.entry_muscle).long(), torch.as_tensor(lay.entry_dof).long()
+    start = net(x).detach()
+
+    def error(a):
+        return float(muscle_torque_error(x, a, muscle, dof, 50).pow(2).sum())
+
+    refined = {}
+    for steps in (30, 3000):
+        a = start.clone()
+        ActivationRefinement(lay, 3, steps, torch.device("cpu"))(x, a)
+        refined[steps] = a
+    assert error(refined[30]) < 0.5 * error(start)
+    assert error(refined[3000]) <= error(refined[30])
+    a = refined[3000]
+    assert float(a.min()) >= 0.0 and float(a.max()) <= 1.0
+    entries = muscle.shape[0]
+    dense = torch.zeros(3, 50, spec.muscle_count)
+    for e in range(entries):
+        dense[:, dof[e] - 6, muscle[e]] += x[:, e]
+    gradient = torch.einsum("adm,ad->am", dense, torch.einsum("adm,am->ad", dense, a) - x[:, entries:])
+    scale = float(gradient.abs().max())
+    tol = 1e-3 * scale
+    assert scale > 0.0
+    assert float(gradient[a <= 0.0].min()) >= -tol  # at the lower bound the loss would rise going up
+    assert float(gradient[a >= 1.0].max()) <= tol
+    inside = (a > 1e-4) & (a < 1.0 - 1e-4)
+    assert int(inside.sum()) > 0 and float(gradient[inside].abs().max()) <= 20 * tol
+
+
+def test_controller_refinement_realises_more_of_the_desired_torque(spec):
+    """With refinement steps the controller's excitations give a torque closer to tau_des than the network's
+    own, from the same state and PD targets."""
+    from gaitwarp.learn.muscle_training import muscle_torque_error
+
+    sim, net, _ = _real_rows(spec, 2, seed=7)
+    lay = sim.msm.moment_arm_layout
+    muscle, dof = torch.as_tensor(lay.entry_muscle).long(), torch.as_tensor(lay.entry_dof).long()
+    target = 0.3 * (2 * torch.rand((2, sim.msm.dof_count - 6), generator=torch.Generator().manual_seed(8)) - 1)
+    errors = {}
+    for steps in (0, 30):
+        ctl = MuscleNetworkController(sim, net, refinement_steps=steps)
+        wp.to_torch(ctl.target_q).copy_(target)
+        ctl(sim)
+        x = wp.to_torch(ctl.network_input)
+        errors[steps] = float(muscle_torque_error(x, sim.torch("muscle_excitation"), muscle, dof, 50).pow(2).mean())
+    assert errors[30] < 0.5 * errors[0], errors

@@ -92,6 +92,10 @@ class GaitEnvConfig:
     """What the stance-ankle feedback reads: ``"raw"``, the centre of mass's forward offset from the stance
     ankle (SIMBICON's quantity), or ``"reference"``, that offset less the reference pose's at the agent's phase,
     so the term answers deviations from the cycle and is near 0 on a gait that follows it."""
+    muscle_refinement_steps: int = 0
+    """Steps of :class:`~gaitwarp.sim.muscle_control.ActivationRefinement` after the muscle network every substep
+    (0: the network's activations, as Generative GaitNet). The network leaves the shipped policy's sagittal leg
+    torques 13 to 26 N m RMS short of tau_des; 30 steps bring that to 3 to 11 (Session 43)."""
     phase_speed_scale: float = 0.001
     """Policy action -> extra phase per control step [cycles]."""
     pelvis_fall_ratio: float = 0.6
@@ -203,6 +207,9 @@ class GaitEnv(VecEnv):
         if self.config.reference_velocity_damping_joints not in VELOCITY_DAMPING_JOINTS:
             raise ValueError(f"GaitEnvConfig.reference_velocity_damping_joints: "
                              f"{self.config.reference_velocity_damping_joints!r} is not one of {VELOCITY_DAMPING_JOINTS}")
+        if self.config.muscle_refinement_steps < 0:
+            raise ValueError(f"GaitEnvConfig.muscle_refinement_steps must be >= 0 (0: none), got "
+                             f"{self.config.muscle_refinement_steps}")
         if not 0.0 <= self.config.reference_velocity_damping <= 1.0:
             raise ValueError(f"GaitEnvConfig.reference_velocity_damping must be in [0, 1], got "
                              f"{self.config.reference_velocity_damping}")
@@ -231,7 +238,8 @@ class GaitEnv(VecEnv):
             # All torch work of the environment on Warp's stream: ordered with the kernels, capturable.
             torch.cuda.set_stream(wp.stream_to_torch(wp.get_stream(self.sim.device)))
         self.network = network
-        self.controller = MuscleNetworkController(self.sim, network, kp_scale=self.config.pd_stiffness_scale)
+        self.controller = MuscleNetworkController(self.sim, network, kp_scale=self.config.pd_stiffness_scale,
+                                                  refinement_steps=self.config.muscle_refinement_steps)
         kp, kd = wp.to_torch(self.controller.dof_kp)[6:], wp.to_torch(self.controller.dof_kd)[6:]
         led = kp > 0
         if self.config.reference_velocity_damping_joints == "knees":

@@ -4,7 +4,8 @@
 per substep it computes tau_des = kp (q_target - q) - kd qd, assembles the network input
 (J^T A, tau_des - J^T P) / 200 in Warp, runs the network with torch on Warp's stream into preallocated
 buffers and copies the activations into ``muscle_excitation``: no host synchronisation and no
-allocation, so the whole control step can be captured in one CUDA graph.
+allocation, so the whole control step can be captured in one CUDA graph. :class:`ActivationRefinement` can
+move the network's activations toward the bounded least-squares optimum of the torque it regresses on.
 """
 
 from __future__ import annotations
@@ -25,6 +26,66 @@ def network_input_size(layout: MomentArmLayout) -> int:
     return int(layout.entry_dof.shape[0]) + int(layout.dof_body.shape[0]) - 6
 
 
+class ActivationRefinement:
+    """Accelerated projected-gradient steps (FISTA) on ||J^T A a + J^T P - tau_des||^2 over activations a in [0, 1],
+    started at the network's activations: the network's own regression loss without its L2 term, solved per agent.
+
+    The network fits the loss on average over all DoFs; on the shipped policy's healthy walk its sagittal hip,
+    knee and ankle torques miss tau_des by 13 to 26 N m RMS where the bounded optimum misses by 0 to 7, and 30 of
+    these steps bring them to 3 to 11 (reports/policy_training.md, Session 43). The step is 1 / L with L = (largest
+    row sum) x (largest column sum) of |J^T A|, an upper bound on ||J^T A||_2^2 (the gradient's Lipschitz
+    constant), as FISTA's convergence needs; it costs no power iteration.
+
+    Args:
+        layout: The model's J^T non-zeros (muscle and DoF of each entry).
+        agents: Rows of the network input.
+        steps: Iterations per call.
+        device: torch device of the network input.
+    """
+
+    def __init__(self, layout: MomentArmLayout, agents: int, steps: int, device: torch.device):
+        self.entry_muscle = torch.as_tensor(layout.entry_muscle, dtype=torch.long, device=device)
+        self.entry_dof = torch.as_tensor(layout.entry_dof, dtype=torch.long, device=device) - 6
+        self.entries = int(self.entry_muscle.shape[0])
+        muscles, dofs = int(layout.muscle_dof_start.shape[0]) - 1, int(layout.dof_body.shape[0]) - 6
+        self.momentum = []
+        """FISTA's extrapolation weights (t_k - 1) / t_{k+1}, made once: no host work per call."""
+        t = 1.0
+        for _ in range(steps):
+            t_next = (1.0 + (1.0 + 4.0 * t * t) ** 0.5) / 2.0
+            self.momentum.append((t - 1.0) / t_next)
+            t = t_next
+        self._y, self._previous, self._gradient, self._column = (
+            torch.zeros((agents, muscles), device=device) for _ in range(4))
+        self._torque, self._row = (torch.zeros((agents, dofs), device=device) for _ in range(2))
+        self._per_entry, self._abs_entry = (torch.zeros((agents, self.entries), device=device) for _ in range(2))
+        self._step_size, self._column_max = (torch.zeros((agents, 1), device=device) for _ in range(2))
+
+    @torch.no_grad()
+    def __call__(self, network_input: torch.Tensor, activation: torch.Tensor) -> None:
+        """Refines ``activation`` [A, M] in place for the rows ``network_input`` [A, N + D - 6] (J^T A and
+        tau_des - J^T P, both over the same scale, which the minimiser does not depend on); no allocation."""
+        jta, target = network_input[:, :self.entries], network_input[:, self.entries:]
+        torch.abs(jta, out=self._abs_entry)
+        self._row.zero_().index_add_(1, self.entry_dof, self._abs_entry)
+        self._column.zero_().index_add_(1, self.entry_muscle, self._abs_entry)
+        torch.amax(self._row, 1, keepdim=True, out=self._step_size)
+        torch.amax(self._column, 1, keepdim=True, out=self._column_max)
+        self._step_size.mul_(self._column_max).clamp_(min=1e-12).reciprocal_()
+        self._y.copy_(activation)
+        self._previous.copy_(activation)
+        for momentum in self.momentum:
+            # Gradient at y: J^T A^T (J^T A y - target), entry by entry.
+            torch.index_select(self._y, 1, self.entry_muscle, out=self._per_entry).mul_(jta)
+            self._torque.zero_().index_add_(1, self.entry_dof, self._per_entry).sub_(target)
+            torch.index_select(self._torque, 1, self.entry_dof, out=self._per_entry).mul_(jta)
+            self._gradient.zero_().index_add_(1, self.entry_muscle, self._per_entry).mul_(self._step_size)
+            torch.sub(self._y, self._gradient, out=activation).clamp_(0.0, 1.0)
+            # y = a + momentum (a - a_previous)
+            torch.sub(activation, self._previous, out=self._y).mul_(momentum).add_(activation)
+            self._previous.copy_(activation)
+
+
 class MuscleNetworkController:
     """Runs a :class:`~gaitwarp.learn.muscle_net.MuscleCoordinationNetwork` every substep.
 
@@ -32,9 +93,11 @@ class MuscleNetworkController:
         sim: The simulator whose agents it drives.
         network: Network on the simulator's torch device with input size :func:`network_input_size`.
         kp_scale: Multiplier of the skeleton file's PD stiffness for tau_des.
+        refinement_steps: :class:`ActivationRefinement` steps after the network each substep (0: the network's
+            activations as they are, as Generative GaitNet).
     """
 
-    def __init__(self, sim, network: MuscleCoordinationNetwork, *, kp_scale: float = 1.0):
+    def __init__(self, sim, network: MuscleCoordinationNetwork, *, kp_scale: float = 1.0, refinement_steps: int = 0):
         msm = sim.msm
         self.sim, self.network = sim, network
         self.device = sim.device
@@ -68,6 +131,8 @@ class MuscleNetworkController:
         self._input_torch = wp.to_torch(self.network_input)
         self._excitation = sim.torch("muscle_excitation")
         self._buffers = network.buffers_for(A, torch_device)
+        self.refinement = (ActivationRefinement(sim.msm.moment_arm_layout, A, refinement_steps, torch_device)
+                           if refinement_steps > 0 else None)
 
     def eval_network_input(self, sim) -> None:
         """tau_des and the network input rows at the current state (J^T A and J^T P must be current)."""
@@ -84,6 +149,12 @@ class MuscleNetworkController:
         if self.device.is_cuda:
             # torch must run on Warp's stream so both land in order (and in the same graph when capturing).
             with torch.cuda.stream(wp.stream_to_torch(wp.get_stream(self.device))):
-                self._excitation.copy_(self.network.forward_into(self._input_torch, self._buffers))
+                self._set_excitation()
         else:
-            self._excitation.copy_(self.network.forward_into(self._input_torch, self._buffers))
+            self._set_excitation()
+
+    def _set_excitation(self) -> None:
+        activation = self.network.forward_into(self._input_torch, self._buffers)
+        if self.refinement is not None:
+            self.refinement(self._input_torch, activation)
+        self._excitation.copy_(activation)
