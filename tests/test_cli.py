@@ -265,6 +265,28 @@ def test_diagnose_policy_compares_the_shipped_policy_with_zero_residuals(capsys)
     assert report["mean_abs_residual_rad"] == pytest.approx(residual_scale * report["mean_abs_action"])
 
 
+def test_muscle_network_gap_reports_the_network_against_refined_activations(capsys):
+    """muscle_network_gap's figures for the shipped policy: refinement lowers the torque error over all DoFs, every
+    figure is finite and a root-mean-square is at least the |mean|; a non-positive step count is named."""
+    import math
+
+    module = load_script("muscle_network_gap")
+    report = module.main(["--policy", str(cli.SHIPPED_POLICY), "--device", "cpu", "--agents", "2", "--seconds", "0.2",
+                          "--steps", "5", "50"])
+    assert report["rows"] == 2 * 6  # 6 control steps of 2 agents
+    network, refined = report["network"], report["refined_50_steps"]
+    assert refined["all_dofs_rms_Nm"] < report["refined_5_steps"]["all_dofs_rms_Nm"] < network["all_dofs_rms_Nm"]
+    for figures in (network, refined):
+        assert 0.0 < figures["mean_activation"] < 1.0
+        for name in ("hip_R", "knee_R", "ankle_R", "hip_L", "knee_L", "ankle_L"):
+            dof = figures[name]
+            assert all(math.isfinite(v) for v in dof.values())
+            assert dof["rms_Nm"] + 0.01 >= abs(dof["mean_Nm"]) and dof["mean_abs_asked_Nm"] > 0.0
+    with pytest.raises(SystemExit):
+        module.main(["--policy", str(cli.SHIPPED_POLICY), "--steps", "0"])
+    assert "--steps must be positive, got [0]" in capsys.readouterr().err
+
+
 def test_right_leg_parts_add_up_to_the_targets_the_step_sets():
     """reference + residual + feedback of diagnose_policy's split of the right hip, knee and ankle is the PD
     target GaitEnv.step sets, and ``actual`` the joint's angle before the step."""

@@ -94,8 +94,9 @@ class GaitEnvConfig:
     so the term answers deviations from the cycle and is near 0 on a gait that follows it."""
     muscle_refinement_steps: int = 0
     """Steps of :class:`~gaitwarp.sim.muscle_control.ActivationRefinement` after the muscle network every substep
-    (0: the network's activations, as Generative GaitNet). The network leaves the shipped policy's sagittal leg
-    torques 13 to 26 N m RMS short of tau_des; 30 steps bring that to 3 to 11 (Session 43)."""
+    (0: the network's activations, as Generative GaitNet). On the shipped policy's healthy walk the network misses
+    the sagittal leg torques the PD asks by 13 to 25 N m RMS, 30 steps by 4 to 11 (``scripts/muscle_network_gap.py``,
+    Session 43)."""
     phase_speed_scale: float = 0.001
     """Policy action -> extra phase per control step [cycles]."""
     pelvis_fall_ratio: float = 0.6

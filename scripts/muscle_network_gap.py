@@ -1,0 +1,107 @@
+"""How far the muscle network's activations fall short of the torque the PD asks, against the bounded optimum.
+
+    python scripts/muscle_network_gap.py --policy assets/policy/policy.pt --device cpu --agents 8 --seconds 5
+
+Healthy agents walk with the policy (its own options, stride = cadence = 1) from random phases; the network input
+of every control step's last substep is kept (J^T A and tau_des - J^T P, as the muscle regression keeps them). On
+those rows, for the network's activations and for them after K steps of
+:class:`~gaitwarp.sim.muscle_control.ActivationRefinement` (``--steps``), it reports the torque error RMS [N m]
+at each sagittal hip, knee and ankle against the asked torque clipped to what activations in [0, 1] can give at
+that DoF (the regression's own clipping: an unreachable demand is no fault of the network), its mean (sign: the
+realised minus the asked torque, in the joint's coordinate), the mean |asked| torque there, the error RMS over all
+DoFs, and the mean activation. Prints one JSON object. The ``--steps`` with many steps approaches the bounded
+least-squares optimum, the best any activations can do at these rows.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+import torch
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, REPO)
+
+from gaitwarp.gait.angles import SAGITTAL, sagittal_coordinates  # noqa: E402
+from gaitwarp.learn.muscle_net import NETWORK_INPUT_SCALE  # noqa: E402
+from gaitwarp.learn.muscle_training import muscle_torque_error, reachable_torque_bounds  # noqa: E402
+from gaitwarp.learn.samplers import ConditionSampler  # noqa: E402
+from gaitwarp.sim.conditions import ConditionLayout, Conditions  # noqa: E402
+from gaitwarp.sim.gait_env import env_options_from, policy_environment  # noqa: E402
+from gaitwarp.sim.muscle_control import ActivationRefinement  # noqa: E402
+from gaitwarp.sim.reference_motion import ReferenceMotion  # noqa: E402
+from gaitwarp.sim.usd_asset import load_usd_asset  # noqa: E402
+
+
+def walk_rows(env, policy, steps: int) -> torch.Tensor:
+    """The network input of each control step's last substep while the policy walks, [steps x A, N + D - 6]."""
+    rows = []
+    env.muscle_tuple_sink = lambda x: rows.append(x.clone())
+    obs = env.reset()
+    with torch.no_grad():
+        for _ in range(steps):
+            obs, *_ = env.step(policy.act_inference(obs))
+    env.muscle_tuple_sink = None
+    return torch.cat(rows)
+
+
+def torque_gap(rows: torch.Tensor, activation: torch.Tensor, entry_muscle: torch.Tensor, entry_dof: torch.Tensor,
+               dofs: dict[str, int]) -> dict:
+    """Torque error figures [N m] of ``activation`` [R, M] on ``rows`` [R, N + D - 6] against the reachable ask;
+    ``dofs``: name -> rotational DoF index."""
+    rotational = rows.shape[1] - entry_muscle.shape[0]
+    error = muscle_torque_error(rows, activation, entry_muscle, entry_dof, rotational)
+    asked = rows[:, entry_muscle.shape[0]:]
+    low, high = reachable_torque_bounds(rows, entry_dof, rotational)
+    reachable = torch.minimum(torch.maximum(asked, low), high)
+    error = NETWORK_INPUT_SCALE * (error + asked - reachable)  # realised minus the reachable ask
+    out = {"all_dofs_rms_Nm": round(float(error.pow(2).mean().sqrt()), 2),
+           "mean_activation": round(float(activation.mean()), 4)}
+    for name, d in dofs.items():
+        out[name] = {"rms_Nm": round(float(error[:, d].pow(2).mean().sqrt()), 2),
+                     "mean_Nm": round(float(error[:, d].mean()), 2),
+                     "mean_abs_asked_Nm": round(float(NETWORK_INPUT_SCALE * reachable[:, d].abs().mean()), 2)}
+    return out
+
+
+def main(argv=None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--policy", required=True, help="policy.pt written by scripts/train_policy.py")
+    parser.add_argument("--device", default=None)
+    parser.add_argument("--agents", type=int, default=8)
+    parser.add_argument("--seconds", type=float, default=5.0)
+    parser.add_argument("--steps", type=int, nargs="+", default=[10, 30, 100],
+                        help="ActivationRefinement steps to compare with the network alone")
+    parser.add_argument("--env", action="append", default=[], metavar="KEY=VALUE",
+                        help="GaitEnvConfig option for the walk instead of the policy's own (repeatable)")
+    args = parser.parse_args(argv)
+    if any(k <= 0 for k in args.steps):
+        parser.error(f"--steps must be positive, got {args.steps}")
+    spec = load_usd_asset()
+    layout = ConditionLayout.from_spec(spec)
+    env, policy = policy_environment(args.policy, spec, ReferenceMotion.from_bvh(spec),
+                                     Conditions.healthy(layout, args.agents, torch.device("cpu")),
+                                     ConditionSampler(layout), device=args.device,
+                                     env_options=env_options_from(args.env))
+    rows = walk_rows(env, policy, int(round(args.seconds / env.control_dt)))
+    moment_arms = env.msm.moment_arm_layout
+    entry_muscle = torch.as_tensor(moment_arms.entry_muscle, dtype=torch.long, device=rows.device)
+    entry_dof = torch.as_tensor(moment_arms.entry_dof, dtype=torch.long, device=rows.device)
+    dofs = {f"{joint}_{side}": sagittal_coordinates(spec, side)[joint] - 7 for side in ("R", "L") for joint in SAGITTAL}
+    with torch.no_grad():
+        network = env.network(rows)
+    report = {"policy": args.policy, "agents": args.agents, "seconds": args.seconds, "rows": int(rows.shape[0]),
+              "network": torque_gap(rows, network, entry_muscle, entry_dof, dofs)}
+    for k in args.steps:
+        refined = network.clone()
+        ActivationRefinement(moment_arms, rows.shape[0], k, rows.device)(rows, refined)
+        report[f"refined_{k}_steps"] = torque_gap(rows, refined, entry_muscle, entry_dof, dofs)
+    print(json.dumps(report, indent=1))
+    return report
+
+
+if __name__ == "__main__":
+    main()
