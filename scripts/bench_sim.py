@@ -11,6 +11,10 @@ For each agent count N it reports agent-substeps per second (N x substeps / wall
 the time of each stage alone, device memory per agent, and the time to re-condition (and reset)
 min(N, 4096) agents in place. ``--peer`` also times MuJoCo Warp stepping the exported MJCF with its own
 muscles (spatial tendons + <muscle> actuators) for the same N, and MuJoCo C on one CPU core.
+``--refinement-steps K`` also times the full substep and the network with K steps of
+:class:`~gaitwarp.sim.muscle_control.ActivationRefinement` after the network (``refined_agent_substeps_per_s``,
+``stage_ms.full_refined``, ``stage_ms.network_refined``), and reports the torque error RMS over all DoFs of the
+network's and of the refined activations at one state after the graphs ran (``refined_torque_error``).
 ``--check`` runs the seeded reference rollout on the device and on the CPU and reports their largest
 difference. On CUDA each timed block is one CUDA graph of ``--substeps`` substeps (one control step),
 replayed ``--reps`` times. Writes ``bench/sim_<device>_<date>.json`` (or under ``--out``).
@@ -35,7 +39,7 @@ sys.path.insert(0, REPO)
 
 from gaitwarp.learn.muscle_net import MuscleCoordinationNetwork  # noqa: E402
 from gaitwarp.sim.builder import build_model  # noqa: E402
-from gaitwarp.sim.muscle_control import MuscleNetworkController, network_input_size  # noqa: E402
+from gaitwarp.sim.muscle_control import NETWORK_INPUT_SCALE, MuscleNetworkController, network_input_size  # noqa: E402
 from gaitwarp.learn.samplers import ConditionSampler  # noqa: E402
 from gaitwarp.sim.reference_rollout import compare_rollouts, reference_rollout  # noqa: E402
 from gaitwarp.sim.simulator import Simulator  # noqa: E402
@@ -67,6 +71,25 @@ def _time_block(fn, device, substeps: int, reps: int) -> float:
     return _seconds_per_call(lambda: [fn() for _ in range(substeps)], device, reps) / substeps
 
 
+def _refined_torque_error(sim, controller, refined) -> dict:
+    """Torque error RMS over all DoFs [N m] of the network's and of the refined excitations at the current state."""
+    from gaitwarp.learn.muscle_training import muscle_torque_error
+
+    layout = sim.msm.moment_arm_layout
+    torch_device = wp.device_to_torch(sim.device)
+    muscle = torch.as_tensor(layout.entry_muscle, dtype=torch.long, device=torch_device)
+    dof = torch.as_tensor(layout.entry_dof, dtype=torch.long, device=torch_device)
+    sim.eval_muscles()
+    sim.eval_jacobians()
+    out = {}
+    for name, ctl in (("network", controller), ("refined", refined)):
+        ctl(sim)
+        x = wp.to_torch(ctl.network_input)
+        error = muscle_torque_error(x, sim.torch("muscle_excitation"), muscle, dof, x.shape[1] - muscle.shape[0])
+        out[f"{name}_rms_Nm"] = round(float(NETWORK_INPUT_SCALE * error.pow(2).mean().sqrt()), 2)
+    return out
+
+
 def _command_line(args: list[str]) -> str:
     """The command that reproduces this run (``--out`` only moves the file, so it is left out)."""
     kept, skip = [], False
@@ -80,7 +103,7 @@ def _command_line(args: list[str]) -> str:
     return " ".join(["python scripts/bench_sim.py", *kept])
 
 
-def bench_one(spec, agents: int, device, substeps: int, reps: int) -> dict:
+def bench_one(spec, agents: int, device, substeps: int, reps: int, refinement_steps: int = 0) -> dict:
     build_start = time.perf_counter()
     msm = build_model(spec, agents, device=device)
     sim = Simulator(msm)
@@ -88,9 +111,12 @@ def bench_one(spec, agents: int, device, substeps: int, reps: int) -> dict:
     torch.manual_seed(0)
     network = MuscleCoordinationNetwork(network_input_size(sim.msm.moment_arm_layout), spec.muscle_count).to(torch_device)
     controller = MuscleNetworkController(sim, network)
+    refined = MuscleNetworkController(sim, network, refinement_steps=refinement_steps) if refinement_steps else None
     build_s = time.perf_counter() - build_start
     generator = torch.Generator().manual_seed(0)
     wp.to_torch(controller.target_q).copy_(0.1 * torch.rand(tuple(controller.target_q.shape), generator=generator))
+    if refined is not None:
+        wp.to_torch(refined.target_q).copy_(wp.to_torch(controller.target_q))
 
     def muscles_only():
         sim.eval_muscles()
@@ -111,6 +137,9 @@ def bench_one(spec, agents: int, device, substeps: int, reps: int) -> dict:
         "network": lambda: controller(sim),
         "activation_force": activation_and_force,
     }
+    if refined is not None:
+        blocks["full_refined"] = lambda: sim.step(controller=refined)
+        blocks["network_refined"] = lambda: refined(sim)
     seconds = {}
     for name, fn in blocks.items():
         seconds[name] = _time_block(fn, device, substeps, reps)
@@ -123,6 +152,10 @@ def bench_one(spec, agents: int, device, substeps: int, reps: int) -> dict:
         "stage_ms": {k: 1e3 * v for k, v in seconds.items()},
         "build_s": round(build_s, 3),
     }
+    if refined is not None:
+        result["refined_agent_substeps_per_s"] = agents / seconds["full_refined"]
+        result["refinement_steps"] = refinement_steps
+        result["refined_torque_error"] = _refined_torque_error(sim, controller, refined)
     # Re-conditioning at a reset: write the anatomy of min(N, 4096) agents in place, notify, reset them.
     count = min(agents, RECONDITION_AGENTS)
     ids = torch.randperm(agents, generator=generator)[:count].to(torch_device)
@@ -150,6 +183,8 @@ def main(argv=None):
     parser.add_argument("--agents", type=int, nargs="+", default=[1, 4, 16], help="agent counts N")
     parser.add_argument("--substeps", type=int, default=16, help="substeps per timed block (one control step)")
     parser.add_argument("--reps", type=int, default=5, help="timed repetitions of each block")
+    parser.add_argument("--refinement-steps", type=int, default=0,
+                        help="also time the substep with this many ActivationRefinement steps after the network")
     parser.add_argument("--peer", action="store_true", help="also time MuJoCo Warp (same N) and MuJoCo C (1 core)")
     parser.add_argument("--check", action="store_true", help="compare the reference rollout on this device and the CPU")
     parser.add_argument("--write-reference", action="store_true",
@@ -185,7 +220,7 @@ def main(argv=None):
         peer, mjcf = peer_mujoco, spec_to_mjcf(spec)
         report["peer_mujoco_c_steps_per_s"] = peer.time_mujoco_c(mjcf)["steps_per_s"]
     for n in args.agents:
-        r = bench_one(spec, n, device, args.substeps, args.reps)
+        r = bench_one(spec, n, device, args.substeps, args.reps, args.refinement_steps)
         if peer is not None:
             p = peer.time_mujoco_warp(mjcf, n, substeps=args.substeps, reps=args.reps, device=device.alias)
             r["peer_mujoco_warp_agent_substeps_per_s"] = p["agent_substeps_per_s"]

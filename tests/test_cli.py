@@ -287,6 +287,19 @@ def test_muscle_network_gap_reports_the_network_against_refined_activations(caps
     assert "--steps must be positive, got [0]" in capsys.readouterr().err
 
 
+def test_bench_sim_times_the_refined_substep(spec):
+    """bench_sim's --refinement-steps: the refined substep is timed beside the plain one, and the refined
+    excitations leave a smaller torque error than the network's at the same state."""
+    module = load_script("bench_sim")
+    import warp as wp
+
+    result = module.bench_one(spec, 2, wp.get_device("cpu"), substeps=1, reps=1, refinement_steps=20)
+    assert result["refinement_steps"] == 20
+    assert 0.0 < result["refined_agent_substeps_per_s"] and result["stage_ms"]["network_refined"] > 0.0
+    error = result["refined_torque_error"]
+    assert 0.0 < error["refined_rms_Nm"] < error["network_rms_Nm"]
+
+
 def test_right_leg_parts_add_up_to_the_targets_the_step_sets():
     """reference + residual + feedback of diagnose_policy's split of the right hip, knee and ankle is the PD
     target GaitEnv.step sets, and ``actual`` the joint's angle before the step."""
