@@ -9,8 +9,9 @@ those rows, for the network's activations and for them after K steps of
 at each sagittal hip, knee and ankle against the asked torque clipped to what activations in [0, 1] can give at
 that DoF (the regression's own clipping: an unreachable demand is no fault of the network), its mean (sign: the
 realised minus the asked torque, in the joint's coordinate), the mean |asked| torque there, the error RMS over all
-DoFs, and the mean activation. Prints one JSON object. The ``--steps`` with many steps approaches the bounded
-least-squares optimum, the best any activations can do at these rows.
+DoFs, and the mean activation. Prints one JSON object. With many ``--steps`` the refinement approaches the
+bounded least-squares optimum of the unclipped ask (what it aims at), so its error is an upper bound on the
+best any activations can do against the clipped one.
 """
 
 from __future__ import annotations

@@ -28,11 +28,12 @@ def network_input_size(layout: MomentArmLayout) -> int:
 
 class ActivationRefinement:
     """Accelerated projected-gradient steps (FISTA) on ||J^T A a + J^T P - tau_des||^2 over activations a in [0, 1],
-    started at the network's activations: the network's own regression loss without its L2 term, solved per agent.
+    started at the network's activations: the torque term of the network's regression loss, on the unclipped
+    tau_des (what the simulation asks; the regression clips its stored targets to each DoF's reach), per agent.
 
     The network fits the loss on average over all DoFs; on the shipped policy's healthy walk its sagittal hip,
     knee and ankle torques miss the reachable part of tau_des by 13 to 25 N m RMS, 30 of these steps bring that to 4
-    to 11 and 1,000 (near the optimum) to 2 to 10 (``scripts/muscle_network_gap.py``; reports/policy_training.md,
+    to 11 and 1,000 to 2 to 10 (``scripts/muscle_network_gap.py``; reports/policy_training.md,
     Session 43). The step is 1 / L with L = (largest
     row sum) x (largest column sum) of |J^T A|, an upper bound on ||J^T A||_2^2 (the gradient's Lipschitz
     constant), as FISTA's convergence needs; it costs no power iteration.
