@@ -88,9 +88,12 @@ def right_leg_parts(env, actions: torch.Tensor) -> torch.Tensor:
     columns = sagittal_coordinates(env.spec, "R")
     reference_q, residual, feedback = env.pd_target_parts(env.clip_actions(actions))
     q = env.sim.torch("joint_q")
-    return torch.stack([SAGITTAL[joint][1] * torch.rad2deg(torch.stack(
-        [reference_q[:, c], residual[:, c - 7], feedback[:, c - 7], q[:, c]], 1))
-        for joint, c in ((joint, columns[joint]) for joint in SAGITTAL)], 1)
+    rows = []
+    for joint, (_, sign, _) in SAGITTAL.items():
+        c = columns[joint]
+        rows.append(sign * torch.rad2deg(torch.stack([reference_q[:, c], residual[:, c - 7], feedback[:, c - 7],
+                                                      q[:, c]], 1)))
+    return torch.stack(rows, 1)
 
 
 LEG_TORQUES = ("desired", "muscles")
@@ -103,8 +106,11 @@ def right_leg_torques(env) -> torch.Tensor:
     columns = sagittal_coordinates(env.spec, "R")
     desired, muscles = wp.to_torch(env.controller.desired_torque), env.sim.torch("joint_f")
     # desired_torque skips the root's 6 DoFs, joint_f has them; coordinate c is rotational DoF c - 7.
-    return torch.stack([SAGITTAL[joint][1] * torch.stack([desired[:, c - 7], muscles[:, c - 1]], 1)
-                        for joint, c in ((joint, columns[joint]) for joint in SAGITTAL)], 1)
+    rows = []
+    for joint, (_, sign, _) in SAGITTAL.items():
+        c = columns[joint]
+        rows.append(sign * torch.stack([desired[:, c - 7], muscles[:, c - 1]], 1))
+    return torch.stack(rows, 1)
 
 
 def passive_torque_summary(torque: torch.Tensor, names: list[str]) -> dict:

@@ -22,16 +22,17 @@ import os
 import sys
 
 import torch
+import warp as wp
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
 
 from gaitwarp.gait.angles import SAGITTAL, sagittal_coordinates  # noqa: E402
 from gaitwarp.learn.muscle_net import NETWORK_INPUT_SCALE  # noqa: E402
-from gaitwarp.learn.muscle_training import muscle_torque_error, reachable_torque_bounds  # noqa: E402
+from gaitwarp.learn.muscle_training import muscle_torque_error, reachable_target  # noqa: E402
 from gaitwarp.learn.samplers import ConditionSampler  # noqa: E402
 from gaitwarp.sim.conditions import ConditionLayout, Conditions  # noqa: E402
-from gaitwarp.sim.gait_env import env_options_from, policy_environment  # noqa: E402
+from gaitwarp.sim.gait_env import env_options_from, policy_environment, steps_to_first_fall  # noqa: E402
 from gaitwarp.sim.muscle_control import ActivationRefinement  # noqa: E402
 from gaitwarp.sim.reference_motion import ReferenceMotion  # noqa: E402
 from gaitwarp.sim.usd_asset import load_usd_asset  # noqa: E402
@@ -41,10 +42,7 @@ def walk_rows(env, policy, steps: int) -> torch.Tensor:
     """The network input of each control step's last substep while the policy walks, [steps x A, N + D - 6]."""
     rows = []
     env.muscle_tuple_sink = lambda x: rows.append(x.clone())
-    obs = env.reset()
-    with torch.no_grad():
-        for _ in range(steps):
-            obs, *_ = env.step(policy.act_inference(obs))
+    steps_to_first_fall(env, env.reset(), policy.act_inference, steps)
     env.muscle_tuple_sink = None
     return torch.cat(rows)
 
@@ -55,10 +53,8 @@ def torque_gap(rows: torch.Tensor, activation: torch.Tensor, entry_muscle: torch
     ``dofs``: name -> rotational DoF index."""
     rotational = rows.shape[1] - entry_muscle.shape[0]
     error = muscle_torque_error(rows, activation, entry_muscle, entry_dof, rotational)
-    asked = rows[:, entry_muscle.shape[0]:]
-    low, high = reachable_torque_bounds(rows, entry_dof, rotational)
-    reachable = torch.minimum(torch.maximum(asked, low), high)
-    error = NETWORK_INPUT_SCALE * (error + asked - reachable)  # realised minus the reachable ask
+    reachable = reachable_target(rows, entry_dof, rotational)
+    error = NETWORK_INPUT_SCALE * (error + rows[:, entry_muscle.shape[0]:] - reachable)  # realised minus reachable ask
     out = {"all_dofs_rms_Nm": round(float(error.pow(2).mean().sqrt()), 2),
            "mean_activation": round(float(activation.mean()), 4)}
     for name, d in dofs.items():
@@ -83,9 +79,10 @@ def main(argv=None) -> dict:
         parser.error(f"--steps must be positive, got {args.steps}")
     spec = load_usd_asset()
     layout = ConditionLayout.from_spec(spec)
+    torch_device = wp.device_to_torch(wp.get_device(args.device))
     env, policy = policy_environment(args.policy, spec, ReferenceMotion.from_bvh(spec),
-                                     Conditions.healthy(layout, args.agents, torch.device("cpu")),
-                                     ConditionSampler(layout), device=args.device,
+                                     Conditions.healthy(layout, args.agents, torch_device),
+                                     ConditionSampler(layout, device=torch_device), device=args.device,
                                      env_options=env_options_from(args.env))
     rows = walk_rows(env, policy, int(round(args.seconds / env.control_dt)))
     moment_arms = env.msm.moment_arm_layout

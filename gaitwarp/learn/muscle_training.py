@@ -51,6 +51,13 @@ def reachable_torque_bounds(x: torch.Tensor, entry_dof: torch.Tensor, rotational
     return low, high
 
 
+def reachable_target(x: torch.Tensor, entry_dof: torch.Tensor, rotational_dof_count: int) -> torch.Tensor:
+    """The target torques (tau_des - J^T P) / s of input rows x [batch, N + D - 6], each clipped to what
+    activations in [0, 1] can give at its DoF (:func:`reachable_torque_bounds`), [batch, D - 6]."""
+    low, high = reachable_torque_bounds(x, entry_dof, rotational_dof_count)
+    return torch.minimum(torch.maximum(x[:, entry_dof.shape[0]:], low), high)
+
+
 @dataclasses.dataclass
 class MuscleTrainingConfig:
     """Options of :class:`MuscleNetworkTrainer`."""
@@ -103,9 +110,7 @@ class MuscleNetworkTrainer:
     def clip_to_reach(self, x: torch.Tensor) -> torch.Tensor:
         """A copy of input rows [batch, N + D - 6] with each target torque clipped to its reachable range."""
         rows = x.detach().clone()
-        entries = self.entry_dof.shape[0]
-        low, high = reachable_torque_bounds(rows, self.entry_dof, self.rotational_dof_count)
-        rows[:, entries:] = torch.minimum(torch.maximum(rows[:, entries:], low), high)
+        rows[:, self.entry_dof.shape[0]:] = reachable_target(rows, self.entry_dof, self.rotational_dof_count)
         return rows
 
     def loss(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

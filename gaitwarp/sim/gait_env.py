@@ -44,8 +44,9 @@ HEAD_BODY = "Head"
 REFERENCE_SAGITTAL = ("bvh", "normative", "normative_landing")
 """Values of :attr:`GaitEnvConfig.reference_sagittal`."""
 STANCE_ANKLE_OFFSETS = ("raw", "reference")
-VELOCITY_DAMPING_JOINTS = ("all", "knees")
 """Values of :attr:`GaitEnvConfig.stance_ankle_offset`."""
+VELOCITY_DAMPING_JOINTS = ("all", "knees")
+"""Values of :attr:`GaitEnvConfig.reference_velocity_damping_joints`."""
 HOLDING_OFFSETS = tuple(0.1 * k for k in range(-8, 9))
 """Candidate offsets [rad] of :attr:`GaitEnvConfig.reference_holding_ratio`: -0.8 to 0.8 in 0.1 steps."""
 HOLDING_PHASES = 10
@@ -207,7 +208,8 @@ class GaitEnv(VecEnv):
                              f"{self.config.curriculum_top_share}")
         if self.config.reference_velocity_damping_joints not in VELOCITY_DAMPING_JOINTS:
             raise ValueError(f"GaitEnvConfig.reference_velocity_damping_joints: "
-                             f"{self.config.reference_velocity_damping_joints!r} is not one of {VELOCITY_DAMPING_JOINTS}")
+                             f"{self.config.reference_velocity_damping_joints!r} is not one of "
+                             f"{VELOCITY_DAMPING_JOINTS}")
         if self.config.muscle_refinement_steps < 0:
             raise ValueError(f"GaitEnvConfig.muscle_refinement_steps must be >= 0 (0: none), got "
                              f"{self.config.muscle_refinement_steps}")
