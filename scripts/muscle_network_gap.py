@@ -9,7 +9,9 @@ those rows, for the network's activations and for them after K steps of
 at each sagittal hip, knee and ankle against the asked torque clipped to what activations in [0, 1] can give at
 that DoF (the regression's own clipping: an unreachable demand is no fault of the network), its mean (sign: the
 realised minus the asked torque, in the joint's coordinate), the mean |asked| torque there, the error RMS over all
-DoFs, and the mean activation. Prints one JSON object. With many ``--steps`` the refinement approaches the
+DoFs, and the mean activation; and for each K the DoFs whose mean realised torque the refinement moves most
+(``largest_mean_torque_changes_Nm``: where a policy trained on the network's torques meets torques it has not
+learnt to expect). Prints one JSON object. With many ``--steps`` the refinement approaches the
 bounded least-squares optimum of the unclipped ask (what it aims at), so its error is an upper bound on the
 best any activations can do against the clipped one.
 """
@@ -64,6 +66,16 @@ def torque_gap(rows: torch.Tensor, activation: torch.Tensor, entry_muscle: torch
     return out
 
 
+def largest_mean_changes(rows: torch.Tensor, network: torch.Tensor, refined: torch.Tensor, entry_muscle: torch.Tensor,
+                         entry_dof: torch.Tensor, dof_names: list[str], count: int = 6) -> dict[str, float]:
+    """The ``count`` DoFs where the mean over ``rows`` of the realised torque J^T A a [N m] moves most from the
+    ``network``'s activations to the ``refined`` ones (both [R, M]): name -> mean change, largest |change| first."""
+    rotational = rows.shape[1] - entry_muscle.shape[0]
+    change = NETWORK_INPUT_SCALE * (muscle_torque_error(rows, refined, entry_muscle, entry_dof, rotational)
+                                    - muscle_torque_error(rows, network, entry_muscle, entry_dof, rotational)).mean(0)
+    return {dof_names[d]: round(float(change[d]), 2) for d in change.abs().argsort(descending=True)[:count].tolist()}
+
+
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--policy", required=True, help="policy.pt written by scripts/train_policy.py")
@@ -96,7 +108,10 @@ def main(argv=None) -> dict:
     for k in args.steps:
         refined = network.clone()
         ActivationRefinement(moment_arms, rows.shape[0], k, rows.device)(rows, refined)
-        report[f"refined_{k}_steps"] = torque_gap(rows, refined, entry_muscle, entry_dof, dofs)
+        report[f"refined_{k}_steps"] = {
+            **torque_gap(rows, refined, entry_muscle, entry_dof, dofs),
+            "largest_mean_torque_changes_Nm": largest_mean_changes(rows, network, refined, entry_muscle, entry_dof,
+                                                                   spec.joint_dof_names)}
     print(json.dumps(report, indent=1))
     return report
 

@@ -265,9 +265,10 @@ def test_diagnose_policy_compares_the_shipped_policy_with_zero_residuals(capsys)
     assert report["mean_abs_residual_rad"] == pytest.approx(residual_scale * report["mean_abs_action"])
 
 
-def test_muscle_network_gap_reports_the_network_against_refined_activations(capsys):
+def test_muscle_network_gap_reports_the_network_against_refined_activations(capsys, spec):
     """muscle_network_gap's figures for the shipped policy: refinement lowers the torque error over all DoFs, every
-    figure is finite and a root-mean-square is at least the |mean|; a non-positive step count is named."""
+    figure is finite and a root-mean-square is at least the |mean|, the DoFs the refinement moves most are named
+    largest first; a non-positive step count is named."""
     import math
 
     module = load_script("muscle_network_gap")
@@ -282,9 +283,28 @@ def test_muscle_network_gap_reports_the_network_against_refined_activations(caps
             dof = figures[name]
             assert all(math.isfinite(v) for v in dof.values())
             assert dof["rms_Nm"] + 0.01 >= abs(dof["mean_Nm"]) and dof["mean_abs_asked_Nm"] > 0.0
+    changes = refined["largest_mean_torque_changes_Nm"]
+    assert len(changes) == 6 and set(changes) <= set(spec.joint_dof_names)
+    assert list(changes.values()) == sorted(changes.values(), key=abs, reverse=True)
     with pytest.raises(SystemExit):
         module.main(["--policy", str(cli.SHIPPED_POLICY), "--steps", "0"])
     assert "--steps must be positive, got [0]" in capsys.readouterr().err
+
+
+def test_muscle_network_gap_largest_mean_changes_by_hand():
+    """Three non-zeros of J^T A over three DoFs: from all activations 0 to all 1 each DoF's torque moves by its
+    row's sum times the input scale, averaged over the rows, and the DoFs come largest |change| first."""
+    from gaitwarp.learn.muscle_net import NETWORK_INPUT_SCALE
+
+    module = load_script("muscle_network_gap")
+    entry_muscle, entry_dof = torch.tensor([0, 1, 1]), torch.tensor([6, 6, 8])  # DoFs after the root's 6
+    rows = torch.tensor([[1.0, 2.0, -5.0, 0.3, 0.1, 0.2],
+                         [3.0, 0.0, -2.0, 0.0, 0.4, 0.0]])  # 3 J^T A entries, then 3 targets (cancel out)
+    changes = module.largest_mean_changes(rows, torch.zeros(2, 2), torch.ones(2, 2), entry_muscle, entry_dof,
+                                          ["a", "b", "c"], count=2)
+    assert list(changes) == ["c", "a"]
+    assert changes["c"] == pytest.approx(round(-3.5 * NETWORK_INPUT_SCALE, 2))
+    assert changes["a"] == pytest.approx(round(3.0 * NETWORK_INPUT_SCALE, 2))
 
 
 def test_bench_sim_times_the_refined_substep(spec):
