@@ -3,6 +3,7 @@
 import pathlib
 
 import numpy as np
+import pytest
 import torch
 import warp as wp
 
@@ -203,6 +204,43 @@ def test_activation_refinement_reaches_the_bounded_least_squares_optimum(spec):
     assert float(gradient[a >= 1.0].max()) <= tol
     inside = (a > 1e-4) & (a < 1.0 - 1e-4)
     assert int(inside.sum()) > 0 and float(gradient[inside].abs().max()) <= 20 * tol
+
+
+def test_activation_refinement_follows_dense_fista_step_by_step(spec):
+    """The kernels' iterates against FISTA written densely in float64 with numpy (J^T A rebuilt entry by entry,
+    the step 1 / (largest row sum x largest column sum of |J^T A|)): equal after 1, 5 and 30 steps; more rows
+    than it was made for, or an entry on the root's DoFs, are named."""
+    import dataclasses
+
+    from gaitwarp.sim.muscle_control import ActivationRefinement
+
+    sim, net, x = _real_rows(spec, 3, seed=9)
+    lay = sim.msm.moment_arm_layout
+    start = net(x).detach()
+    entries = lay.entry_muscle.shape[0]
+    xd = x.double().numpy()
+    dense = np.zeros((3, 50, spec.muscle_count))
+    for e in range(entries):
+        dense[:, lay.entry_dof[e] - 6, lay.entry_muscle[e]] += xd[:, e]
+    target = xd[:, entries:]
+    step = 1.0 / (np.abs(dense).sum(2).max(1) * np.abs(dense).sum(1).max(1))
+    for steps in (1, 5, 30):
+        a = start.clone()
+        ActivationRefinement(lay, 3, steps, torch.device("cpu"))(x, a)
+        ref = start.double().numpy()
+        y, t = ref.copy(), 1.0
+        for _ in range(steps):
+            gradient = np.einsum("adm,ad->am", dense, np.einsum("adm,am->ad", dense, y) - target)
+            new = np.clip(y - step[:, None] * gradient, 0.0, 1.0)
+            t_next = (1.0 + np.sqrt(1.0 + 4.0 * t * t)) / 2.0
+            y, ref, t = new + (t - 1.0) / t_next * (new - ref), new, t_next
+        assert np.abs(a.double().numpy() - ref).max() < 1e-4, steps
+        assert np.abs(a.double().numpy() - start.double().numpy()).max() > 1e-3  # it moved
+    with pytest.raises(ValueError, match="3 rows of network input, made for at most 2"):
+        ActivationRefinement(lay, 2, 1, torch.device("cpu"))(x, start.clone())
+    rooted = dataclasses.replace(lay, entry_dof=np.where(np.arange(entries) == 0, 3, lay.entry_dof).astype(np.int32))
+    with pytest.raises(ValueError, match="free root"):
+        ActivationRefinement(rooted, 3, 1, torch.device("cpu"))
 
 
 def test_controller_refinement_realises_more_of_the_desired_torque(spec):

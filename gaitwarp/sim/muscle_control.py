@@ -14,6 +14,7 @@ import numpy as np
 import torch
 import warp as wp
 
+from ..kernels import activation_refinement as refinement
 from ..kernels import pd
 from ..learn.muscle_net import NETWORK_INPUT_SCALE, MuscleCoordinationNetwork
 from .builder import pd_damping
@@ -36,7 +37,8 @@ class ActivationRefinement:
     to 11 and 1,000 to 2 to 10 (``scripts/muscle_network_gap.py``; reports/policy_training.md,
     Session 43). The step is 1 / L with L = (largest
     row sum) x (largest column sum) of |J^T A|, an upper bound on ||J^T A||_2^2 (the gradient's Lipschitz
-    constant), as FISTA's convergence needs; it costs no power iteration.
+    constant), as FISTA's convergence needs; it costs no power iteration. Warp kernels
+    (:mod:`gaitwarp.kernels.activation_refinement`) over the inputs' torch memory, without a copy.
 
     Args:
         layout: The model's J^T non-zeros (muscle and DoF of each entry).
@@ -46,10 +48,21 @@ class ActivationRefinement:
     """
 
     def __init__(self, layout: MomentArmLayout, agents: int, steps: int, device: torch.device):
-        self.entry_muscle = torch.as_tensor(layout.entry_muscle, dtype=torch.long, device=device)
-        self.entry_dof = torch.as_tensor(layout.entry_dof, dtype=torch.long, device=device) - 6
-        self.entries = int(self.entry_muscle.shape[0])
-        muscles, dofs = int(layout.muscle_dof_start.shape[0]) - 1, int(layout.dof_body.shape[0]) - 6
+        entry_rotational_dof = np.asarray(layout.entry_dof, np.int32) - 6
+        if entry_rotational_dof.size and entry_rotational_dof.min() < 0:
+            raise ValueError("MomentArmLayout.entry_dof: a muscle entry on the free root's DoF (0 to 5); "
+                             "muscles act on rotational DoFs only")
+        self.muscles, self.dofs = int(layout.muscle_dof_start.shape[0]) - 1, int(layout.dof_body.shape[0]) - 6
+        self.entries = int(entry_rotational_dof.shape[0])
+        self.device = wp.device_from_torch(device)
+        # The entries come grouped by muscle (columns of J^T A); the residual sums them by DoF (rows).
+        dof_entry = np.argsort(entry_rotational_dof, kind="stable").astype(np.int32)
+        dof_entry_start = np.concatenate([[0], np.cumsum(np.bincount(entry_rotational_dof, minlength=self.dofs))])
+        self.muscle_entry_start = wp.array(np.asarray(layout.muscle_dof_start, np.int32), dtype=int, device=self.device)
+        self.entry_muscle = wp.array(np.asarray(layout.entry_muscle, np.int32), dtype=int, device=self.device)
+        self.entry_rotational_dof = wp.array(entry_rotational_dof, dtype=int, device=self.device)
+        self.dof_entry = wp.array(dof_entry, dtype=int, device=self.device)
+        self.dof_entry_start = wp.array(dof_entry_start.astype(np.int32), dtype=int, device=self.device)
         self.momentum = []
         """FISTA's extrapolation weights (t_k - 1) / t_{k+1}, made once: no host work per call."""
         t = 1.0
@@ -57,35 +70,40 @@ class ActivationRefinement:
             t_next = (1.0 + (1.0 + 4.0 * t * t) ** 0.5) / 2.0
             self.momentum.append((t - 1.0) / t_next)
             t = t_next
-        self._y, self._previous, self._gradient, self._column = (
-            torch.zeros((agents, muscles), device=device) for _ in range(4))
-        self._torque, self._row = (torch.zeros((agents, dofs), device=device) for _ in range(2))
-        self._per_entry, self._abs_entry = (torch.zeros((agents, self.entries), device=device) for _ in range(2))
-        self._step_size, self._column_max = (torch.zeros((agents, 1), device=device) for _ in range(2))
+        self._extrapolated = wp.zeros((agents, self.muscles), dtype=float, device=self.device)
+        self._residual = wp.zeros((agents, self.dofs), dtype=float, device=self.device)
+        self._step_size = wp.zeros(agents, dtype=float, device=self.device)
 
-    @torch.no_grad()
     def __call__(self, network_input: torch.Tensor, activation: torch.Tensor) -> None:
         """Refines ``activation`` [A, M] in place for the rows ``network_input`` [A, N + D - 6] (J^T A and
-        tau_des - J^T P, both over the same scale, which the minimiser does not depend on); no allocation."""
-        jta, target = network_input[:, :self.entries], network_input[:, self.entries:]
-        torch.abs(jta, out=self._abs_entry)
-        self._row.zero_().index_add_(1, self.entry_dof, self._abs_entry)
-        self._column.zero_().index_add_(1, self.entry_muscle, self._abs_entry)
-        torch.amax(self._row, 1, keepdim=True, out=self._step_size)
-        torch.amax(self._column, 1, keepdim=True, out=self._column_max)
-        self._step_size.mul_(self._column_max).clamp_(min=1e-12).reciprocal_()
-        self._y.copy_(activation)
-        self._previous.copy_(activation)
+        tau_des - J^T P, both over the same scale, which the minimiser does not depend on); no allocation.
+
+        Launches on Warp's current stream of the device; when torch's current stream differs (a caller outside
+        :class:`MuscleNetworkController`, which runs torch on Warp's stream), on torch's, so the network's
+        activations are written before they are read."""
+        if network_input.is_cuda and (torch.cuda.current_stream(network_input.device).cuda_stream
+                                      != wp.get_stream(self.device).cuda_stream):
+            with wp.ScopedStream(wp.stream_from_torch(network_input.device)):
+                self._refine(network_input, activation)
+        else:
+            self._refine(network_input, activation)
+
+    def _refine(self, network_input: torch.Tensor, activation: torch.Tensor) -> None:
+        x, a = wp.from_torch(network_input, requires_grad=False), wp.from_torch(activation, requires_grad=False)
+        agents = x.shape[0]
+        if agents > self._step_size.shape[0]:
+            raise ValueError(f"ActivationRefinement: {agents} rows of network input, made for at most "
+                             f"{self._step_size.shape[0]}")
+        wp.launch(refinement.eval_refinement_step_size, dim=agents, device=self.device,
+                  inputs=[self.muscle_entry_start, self.dof_entry_start, self.dof_entry, x], outputs=[self._step_size])
+        wp.copy(self._extrapolated, a)
         for momentum in self.momentum:
-            # Gradient at y: J^T A^T (J^T A y - target), entry by entry.
-            torch.index_select(self._y, 1, self.entry_muscle, out=self._per_entry).mul_(jta)
-            self._torque.zero_().index_add_(1, self.entry_dof, self._per_entry).sub_(target)
-            torch.index_select(self._torque, 1, self.entry_dof, out=self._per_entry).mul_(jta)
-            self._gradient.zero_().index_add_(1, self.entry_muscle, self._per_entry).mul_(self._step_size)
-            torch.sub(self._y, self._gradient, out=activation).clamp_(0.0, 1.0)
-            # y = a + momentum (a - a_previous)
-            torch.sub(activation, self._previous, out=self._y).mul_(momentum).add_(activation)
-            self._previous.copy_(activation)
+            wp.launch(refinement.eval_refinement_residual, dim=(agents, self.dofs), device=self.device,
+                      inputs=[self.entries, self.dof_entry_start, self.dof_entry, self.entry_muscle, x,
+                              self._extrapolated], outputs=[self._residual])
+            wp.launch(refinement.apply_refinement_step, dim=(agents, self.muscles), device=self.device,
+                      inputs=[momentum, self.muscle_entry_start, self.entry_rotational_dof, x, self._residual,
+                              self._step_size, a, self._extrapolated])
 
 
 class MuscleNetworkController:
