@@ -77,18 +77,8 @@ class ActivationRefinement:
     def __call__(self, network_input: torch.Tensor, activation: torch.Tensor) -> None:
         """Refines ``activation`` [A, M] in place for the rows ``network_input`` [A, N + D - 6] (J^T A and
         tau_des - J^T P, both over the same scale, which the minimiser does not depend on); no allocation.
-
-        Launches on Warp's current stream of the device; when torch's current stream differs (a caller outside
-        :class:`MuscleNetworkController`, which runs torch on Warp's stream), on torch's, so the network's
-        activations are written before they are read."""
-        if network_input.is_cuda and (torch.cuda.current_stream(network_input.device).cuda_stream
-                                      != wp.get_stream(self.device).cuda_stream):
-            with wp.ScopedStream(wp.stream_from_torch(network_input.device)):
-                self._refine(network_input, activation)
-        else:
-            self._refine(network_input, activation)
-
-    def _refine(self, network_input: torch.Tensor, activation: torch.Tensor) -> None:
+        Launches on Warp's current stream, where the callers run torch (:class:`MuscleNetworkController`, and
+        :class:`~gaitwarp.sim.gait_env.GaitEnv` for all torch work), so the network's activations are ready."""
         x, a = wp.from_torch(network_input, requires_grad=False), wp.from_torch(activation, requires_grad=False)
         agents = x.shape[0]
         if agents > self._step_size.shape[0]:
