@@ -95,7 +95,7 @@ def test_reference_velocity_damping_damps_toward_the_reference_velocity(spec, re
     """tau_des = kp (q_target - q) - kd (qd - share x qd_reference): at the reference's own pose and velocity,
     with no residual, share 1 asks for no torque at all, share 0 for the damping -kd qd_reference, share 0.5
     for half of it; on the knees only, share 1 asks for none at the knees and the full damping elsewhere; a share
-    outside [0, 1] and an unknown joint set are named."""
+    outside [0, 1], an unknown joint set and a joint set with no share are named."""
     torques = {}
     for share, joints in ((0.0, "all"), (0.5, "all"), (1.0, "all"), (1.0, "knees")):
         env = _env(spec, reference, reference_velocity_damping=share, reference_velocity_damping_joints=joints)
@@ -123,6 +123,9 @@ def test_reference_velocity_damping_damps_toward_the_reference_velocity(spec, re
         _env(spec, reference, reference_velocity_damping=1.5)
     with pytest.raises(ValueError, match=r"reference_velocity_damping_joints: 'hips' is not one of"):
         _env(spec, reference, reference_velocity_damping_joints="hips")
+    with pytest.raises(ValueError, match=r"reference_velocity_damping_joints='knees' needs reference_velocity_damping "
+                                         r"in \(0, 1\]; got 0"):
+        _env(spec, reference, reference_velocity_damping_joints="knees")
 
 
 def test_muscle_refinement_option_refines_the_network_in_the_step(spec, reference):

@@ -216,6 +216,11 @@ class GaitEnv(VecEnv):
         if not 0.0 <= self.config.reference_velocity_damping <= 1.0:
             raise ValueError(f"GaitEnvConfig.reference_velocity_damping must be in [0, 1], got "
                              f"{self.config.reference_velocity_damping}")
+        if self.config.reference_velocity_damping_joints != "all" and self.config.reference_velocity_damping == 0.0:
+            # A joint set with no share leads nothing: a run asked for a knee lead would silently train without one.
+            raise ValueError(f"GaitEnvConfig.reference_velocity_damping_joints="
+                             f"{self.config.reference_velocity_damping_joints!r} needs reference_velocity_damping in "
+                             f"(0, 1]; got 0 (no lead)")
         if self.config.reference_holding_ratio < 0.0:
             raise ValueError(f"GaitEnvConfig.reference_holding_ratio must be >= 0 (0: the reference unbent), got "
                              f"{self.config.reference_holding_ratio}")
