@@ -4,8 +4,12 @@
 #   bash .gpu/p2/unpack.sh && python3 -m pip install -q --no-index --no-deps --target /tmp/site .whl/*.whl \
 #     && bash scripts/gpu_battery.sh check
 #   bash scripts/gpu_battery.sh recondition | bench | train [minutes [agents [name [train_policy.py options]]]]
+#   bash scripts/gpu_battery.sh eval policy.pt name [eval_policy.py options]
 #   (later calls, machine still warm). Named runs can train side by side on one card to compare options at
 #   equal wall time, e.g. `train 6 4096 a & train 6 4096 b --env residual_scale=0.1; wait`.
+#   eval scores a policy (a run's /tmp/gwrun-NAME/policy.pt, or the shipped one as a baseline on the same card)
+#   on 36 healthy bodies, levels 0.75 and 1 and the full range in about a minute (21 min on a 2-core CPU), into
+#   $OUT/eval-NAME; its figures compare only with others from the same kind of card.
 # Results land under $OUT (or out/gpu). The first run on a fresh machine also compiles the kernels (~2 min).
 # Training resumes across calls (in /tmp/gwrun while the machine stays warm) and across machines: the
 # checkpoint comes back split into 15 MB parts (run/ckpt.part.*, as device results are at most 16 MB a
@@ -21,11 +25,13 @@ set -euo pipefail
 out=${OUT:-out/gpu}
 mkdir -p "$out"
 export PYTHONPATH=$PWD:/tmp/site MUJOCO_GL=egl PYTHONUNBUFFERED=1
-step=${1:?usage: gpu_battery.sh check|recondition|bench|train [minutes [agents [name [options]]]]}
+step=${1:?usage: gpu_battery.sh check|recondition|bench|train [minutes [agents [name [options]]]]|eval policy name [options]}
 case "$step" in
   check) python3 scripts/check_devices.py --device cuda:0 --out "$out" ;;
   recondition) python3 scripts/profile_recondition.py --device cuda:0 --agents 8192 --count 4096 --reps 3 ;;
   bench) python3 scripts/bench_sim.py --device cuda:0 --agents 1024 4096 8192 16384 --reps 10 --peer --check --out "$out" ;;
+  eval) python3 scripts/eval_policy.py --policy "${2:?eval needs a policy.pt}" --device cuda:0 --agents 4 --seconds 10 \
+         --levels 0.75 1 --out "$out/eval-${3:?eval needs a name}" --no-progress "${@:4}" ;;
   train)
     # The run lives in /tmp/gwrun, which outlasts a call while the machine stays warm. A fresh machine
     # resumes from the checkpoint parts (and log.csv) in runs/gait/, or runs/NAME/ for a named run, if a call
@@ -67,7 +73,7 @@ case "$step" in
       -cf - "$(basename "$(dirname "$cache")")/$(basename "$cache")" \
       | xz -T0 -6 > "$out/warp_cache.tar.xz"
     [ "$(stat -c %s "$out/warp_cache.tar.xz")" -le 15728640 ] || { echo "kernel cache over 15 MB: not kept"; rm "$out/warp_cache.tar.xz"; } ;;
-  *) echo "unknown step $step (check|recondition|bench|train)"; exit 2 ;;
+  *) echo "unknown step $step (check|recondition|bench|train|eval)"; exit 2 ;;
 # Warp's module-load lines are counted, not printed: how much a carried kernel cache saved.
 esac 2>&1 | awk '/^Module .* load on device/ { if (/\(compiled\)/) built++; else loaded++; next }
   { print; fflush() }
