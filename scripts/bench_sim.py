@@ -15,6 +15,8 @@ muscles (spatial tendons + <muscle> actuators) for the same N, and MuJoCo C on o
 :class:`~gaitwarp.sim.muscle_control.ActivationRefinement` after the network (``refined_agent_substeps_per_s``,
 ``stage_ms.full_refined``, ``stage_ms.network_refined``), and reports the torque error RMS over all DoFs of the
 network's and of the refined activations at one state after the graphs ran (``refined_torque_error``).
+``--mirror-average`` also times them with the network averaged with its mirror image
+(``stage_ms.full_mirror_averaged``, ``stage_ms.network_mirror_averaged``).
 ``--check`` runs the seeded reference rollout on the device and on the CPU and reports their largest
 difference. On CUDA each timed block is one CUDA graph of ``--substeps`` substeps (one control step),
 replayed ``--reps`` times. Writes ``bench/sim_<device>_<date>.json`` (or under ``--out``).
@@ -103,7 +105,8 @@ def _command_line(args: list[str]) -> str:
     return " ".join(["python scripts/bench_sim.py", *kept])
 
 
-def bench_one(spec, agents: int, device, substeps: int, reps: int, refinement_steps: int = 0) -> dict:
+def bench_one(spec, agents: int, device, substeps: int, reps: int, refinement_steps: int = 0,
+              mirror_average: bool = False) -> dict:
     build_start = time.perf_counter()
     msm = build_model(spec, agents, device=device)
     sim = Simulator(msm)
@@ -112,11 +115,13 @@ def bench_one(spec, agents: int, device, substeps: int, reps: int, refinement_st
     network = MuscleCoordinationNetwork(network_input_size(sim.msm.moment_arm_layout), spec.muscle_count).to(torch_device)
     controller = MuscleNetworkController(sim, network)
     refined = MuscleNetworkController(sim, network, refinement_steps=refinement_steps) if refinement_steps else None
+    mirrored = MuscleNetworkController(sim, network, mirror_average=True) if mirror_average else None
     build_s = time.perf_counter() - build_start
     generator = torch.Generator().manual_seed(0)
     wp.to_torch(controller.target_q).copy_(0.1 * torch.rand(tuple(controller.target_q.shape), generator=generator))
-    if refined is not None:
-        wp.to_torch(refined.target_q).copy_(wp.to_torch(controller.target_q))
+    for other in (refined, mirrored):
+        if other is not None:
+            wp.to_torch(other.target_q).copy_(wp.to_torch(controller.target_q))
 
     def muscles_only():
         sim.eval_muscles()
@@ -140,6 +145,9 @@ def bench_one(spec, agents: int, device, substeps: int, reps: int, refinement_st
     if refined is not None:
         blocks["full_refined"] = lambda: sim.step(controller=refined)
         blocks["network_refined"] = lambda: refined(sim)
+    if mirrored is not None:
+        blocks["full_mirror_averaged"] = lambda: sim.step(controller=mirrored)
+        blocks["network_mirror_averaged"] = lambda: mirrored(sim)
     seconds = {}
     for name, fn in blocks.items():
         seconds[name] = _time_block(fn, device, substeps, reps)
@@ -185,6 +193,8 @@ def main(argv=None):
     parser.add_argument("--reps", type=int, default=5, help="timed repetitions of each block")
     parser.add_argument("--refinement-steps", type=int, default=0,
                         help="also time the substep with this many ActivationRefinement steps after the network")
+    parser.add_argument("--mirror-average", action="store_true",
+                        help="also time the substep with the network averaged with its mirror image")
     parser.add_argument("--peer", action="store_true", help="also time MuJoCo Warp (same N) and MuJoCo C (1 core)")
     parser.add_argument("--check", action="store_true", help="compare the reference rollout on this device and the CPU")
     parser.add_argument("--write-reference", action="store_true",
@@ -220,7 +230,7 @@ def main(argv=None):
         peer, mjcf = peer_mujoco, spec_to_mjcf(spec)
         report["peer_mujoco_c_steps_per_s"] = peer.time_mujoco_c(mjcf)["steps_per_s"]
     for n in args.agents:
-        r = bench_one(spec, n, device, args.substeps, args.reps, args.refinement_steps)
+        r = bench_one(spec, n, device, args.substeps, args.reps, args.refinement_steps, args.mirror_average)
         if peer is not None:
             p = peer.time_mujoco_warp(mjcf, n, substeps=args.substeps, reps=args.reps, device=device.alias)
             r["peer_mujoco_warp_agent_substeps_per_s"] = p["agent_substeps_per_s"]

@@ -11,7 +11,9 @@ that DoF (the regression's own clipping: an unreachable demand is no fault of th
 realised minus the asked torque, in the joint's coordinate), the mean |asked| torque there, the error RMS over all
 DoFs, and the mean activation; and for each K the DoFs whose mean realised torque the refinement moves most
 (``largest_mean_torque_changes_Nm``: where a policy trained on the network's torques meets torques it has not
-learnt to expect). Prints one JSON object. With many ``--steps`` the refinement approaches the
+learnt to expect). The same figures for the network averaged with its mirror image (``network_mirror_averaged``,
+``GaitEnvConfig.muscle_network_mirror_average``), and ``activation_mirror_difference``: the mean |f(x) - P f(M x)|
+over rows and muscles, 0 for a network that gives mirror states mirror activations. Prints one JSON object. With many ``--steps`` the refinement approaches the
 bounded least-squares optimum of the unclipped ask (what it aims at), so its error is an upper bound on the
 best any activations can do against the clipped one.
 """
@@ -35,7 +37,7 @@ from gaitwarp.learn.muscle_training import muscle_torque_error, reachable_target
 from gaitwarp.learn.samplers import ConditionSampler  # noqa: E402
 from gaitwarp.sim.conditions import ConditionLayout, Conditions  # noqa: E402
 from gaitwarp.sim.gait_env import env_options_from, policy_environment, steps_to_first_fall  # noqa: E402
-from gaitwarp.sim.muscle_control import ActivationRefinement  # noqa: E402
+from gaitwarp.sim.muscle_control import ActivationRefinement, network_mirror_map  # noqa: E402
 from gaitwarp.sim.reference_motion import ReferenceMotion  # noqa: E402
 from gaitwarp.sim.usd_asset import load_usd_asset  # noqa: E402
 
@@ -101,10 +103,15 @@ def main(argv=None) -> dict:
     entry_muscle = torch.as_tensor(moment_arms.entry_muscle, dtype=torch.long, device=rows.device)
     entry_dof = torch.as_tensor(moment_arms.entry_dof, dtype=torch.long, device=rows.device)
     dofs = {f"{joint}_{side}": sagittal_coordinates(spec, side)[joint] - 7 for side in ("R", "L") for joint in SAGITTAL}
+    source, sign, muscle = (torch.as_tensor(x, device=rows.device) for x in network_mirror_map(spec, moment_arms))
     with torch.no_grad():
         network = env.network(rows)
+        mirror_image = env.network(rows[:, source] * sign.float())[:, muscle]
     report = {"policy": args.policy, "agents": args.agents, "seconds": args.seconds, "rows": int(rows.shape[0]),
-              "network": torque_gap(rows, network, entry_muscle, entry_dof, dofs)}
+              "network": torque_gap(rows, network, entry_muscle, entry_dof, dofs),
+              "activation_mirror_difference": round(float((network - mirror_image).abs().mean()), 4),
+              "network_mirror_averaged": torque_gap(rows, 0.5 * (network + mirror_image), entry_muscle, entry_dof,
+                                                    dofs)}
     for k in args.steps:
         refined = network.clone()
         ActivationRefinement(moment_arms, rows.shape[0], k, rows.device)(rows, refined)

@@ -268,7 +268,7 @@ def test_diagnose_policy_compares_the_shipped_policy_with_zero_residuals(capsys)
 def test_muscle_network_gap_reports_the_network_against_refined_activations(capsys, spec):
     """muscle_network_gap's figures for the shipped policy: refinement lowers the torque error over all DoFs, every
     figure is finite and a root-mean-square is at least the |mean|, the DoFs the refinement moves most are named
-    largest first; a non-positive step count is named."""
+    largest first, the shipped network is not mirror-symmetric; a non-positive step count is named."""
     import math
 
     module = load_script("muscle_network_gap")
@@ -277,7 +277,8 @@ def test_muscle_network_gap_reports_the_network_against_refined_activations(caps
     assert report["rows"] == 2 * 6  # 6 control steps of 2 agents
     network, refined = report["network"], report["refined_50_steps"]
     assert refined["all_dofs_rms_Nm"] < report["refined_5_steps"]["all_dofs_rms_Nm"] < network["all_dofs_rms_Nm"]
-    for figures in (network, refined):
+    assert report["activation_mirror_difference"] > 0.01
+    for figures in (network, refined, report["network_mirror_averaged"]):
         assert 0.0 < figures["mean_activation"] < 1.0
         for name in ("hip_R", "knee_R", "ankle_R", "hip_L", "knee_L", "ankle_L"):
             dof = figures[name]
@@ -308,13 +309,16 @@ def test_muscle_network_gap_largest_mean_changes_by_hand():
 
 
 def test_bench_sim_times_the_refined_substep(spec):
-    """bench_sim's --refinement-steps: the refined substep is timed beside the plain one, and the refined
-    excitations leave a smaller torque error than the network's at the same state."""
+    """bench_sim's --refinement-steps and --mirror-average: the refined and the mirror-averaged substeps are timed
+    beside the plain one, and the refined excitations leave a smaller torque error than the network's at the same
+    state."""
     module = load_script("bench_sim")
     import warp as wp
 
-    result = module.bench_one(spec, 2, wp.get_device("cpu"), substeps=1, reps=1, refinement_steps=20)
+    result = module.bench_one(spec, 2, wp.get_device("cpu"), substeps=1, reps=1, refinement_steps=20,
+                              mirror_average=True)
     assert result["refinement_steps"] == 20
+    assert result["stage_ms"]["full_mirror_averaged"] > 0.0 and result["stage_ms"]["network_mirror_averaged"] > 0.0
     assert 0.0 < result["refined_agent_substeps_per_s"] and result["stage_ms"]["network_refined"] > 0.0
     error = result["refined_torque_error"]
     assert 0.0 < error["refined_rms_Nm"] < error["network_rms_Nm"]

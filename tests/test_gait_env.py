@@ -1,5 +1,6 @@
 """The walking environment: shapes, reward terms, falls, resets that re-condition only the reset agents."""
 
+import dataclasses
 import math
 
 import newton
@@ -15,7 +16,7 @@ from gaitwarp.learn.samplers import ConditionSampler
 from gaitwarp.sim.conditions import FIELDS, ConditionLayout, Conditions
 from gaitwarp.sim.balance import GAIN_NAMES, TUNED_GAINS
 from gaitwarp.sim.gait_env import HOLDING_OFFSETS, HOLDING_PHASES, GaitEnv, GaitEnvConfig
-from gaitwarp.sim.muscle_control import network_input_size
+from gaitwarp.sim.muscle_control import network_input_size, network_mirror_map
 from gaitwarp.sim.passive_load import reference_passive_ratio
 from gaitwarp.sim.reference_motion import ReferenceMotion, mirror_joint_q
 from gaitwarp.sim.rotations import quat_mul, quat_rotate
@@ -375,10 +376,10 @@ def test_heading_observation_is_the_pelvis_yaw_and_the_rest_is_heading_invariant
     torch.testing.assert_close(obs[1, rest], obs[0, rest], atol=1e-4, rtol=0)
 
 
-def test_mirror_maps_match_the_simulated_mirror_image(spec, reference):
-    # Agent 0: a random anatomy in a perturbed reference pose with random velocities. Agent 1: its mirror image,
-    # built independently of GaitEnv.mirror_maps (conditions swapped by name, the pose by mirror_joint_q, the
-    # phase half a cycle on), simulated: its observation must be agent 0's, mapped.
+def _mirror_pair(spec, reference, **config):
+    """Agent 0: a random anatomy in a perturbed reference pose with random velocities. Agent 1: its mirror image,
+    built independently of GaitEnv.mirror_maps (conditions swapped by name, the pose by mirror_joint_q, the
+    phase half a cycle on), set in the simulation with J current. Returns the environment."""
     layout = ConditionLayout.from_spec(spec)
     one = ConditionSampler(layout).sample(1, torch.Generator().manual_seed(3), level=1.0)
     both = {}
@@ -388,7 +389,8 @@ def test_mirror_maps_match_the_simulated_mirror_image(spec, reference):
         both[f] = torch.cat([value, value[:, [names.index(_sided(n)) for n in names]]])
     torch.manual_seed(0)
     net = MuscleCoordinationNetwork(network_input_size_for(spec), spec.muscle_count, hidden=(32, 32))
-    env = GaitEnv(spec, 2, reference, net, ConditionSampler(layout), device="cpu", conditions=type(one)(**both))
+    env = GaitEnv(spec, 2, reference, net, ConditionSampler(layout), device="cpu", conditions=type(one)(**both),
+                  config=GaitEnvConfig(**config))
     rng = np.random.default_rng(0)
     q, qd = (x.double().numpy() for x in reference.pose(torch.tensor([0.3])))
     q[:, 7:] += rng.normal(0.0, 0.1, q[:, 7:].shape)
@@ -402,6 +404,12 @@ def test_mirror_maps_match_the_simulated_mirror_image(spec, reference):
     env.sim.reset(joint_q=torch.tensor(np.concatenate([q, mirror_joint_q(spec, q)]), dtype=torch.float32),
                   joint_qd=torch.tensor(np.concatenate([qd, qd_mirror]), dtype=torch.float32))
     env.sim.eval_jacobians()
+    return env
+
+
+def test_mirror_maps_match_the_simulated_mirror_image(spec, reference):
+    # Agent 1 is agent 0's mirror image, simulated: its observation must be agent 0's, mapped.
+    env = _mirror_pair(spec, reference)
     obs = env._observation()
     observation_mirror, action_mirror = env.mirror_maps()
     assert obs[0].abs().max() > 0.5 and (obs[0] - obs[1]).abs().max() > 0.5  # the two do differ
@@ -419,6 +427,41 @@ def test_mirror_maps_match_the_simulated_mirror_image(spec, reference):
     env.reference = ReferenceMotion.from_bvh(spec, symmetric=False)  # the capture as it is: no mirror map
     with pytest.raises(ValueError, match="not its own mirror image"):
         env.mirror_maps()
+
+
+def test_network_mirror_map_matches_the_simulated_mirror_image_and_the_average_is_symmetric(spec, reference):
+    """With agent 1 the simulated mirror image of agent 0 and its PD targets mirror_joint_q of agent 0's, its
+    network input row is agent 0's under network_mirror_map (J^T A, tau_des - J^T P); the map and its muscle
+    permutation are involutions. With muscle_network_mirror_average the excitations are (f(x) + P f(M x)) / 2, by
+    hand, and agent 1's are agent 0's mirrored, which the random network alone does not give; a J^T non-zero
+    without its mirror entry is named."""
+    env = _mirror_pair(spec, reference, muscle_network_mirror_average=True)
+    controller, layout = env.controller, env.msm.moment_arm_layout
+    q = env.sim.torch("joint_q")[0].double().numpy()
+    target = q + np.random.default_rng(1).normal(0.0, 0.2, q.shape)
+    wp.to_torch(controller.target_q).copy_(torch.tensor(np.stack([target, mirror_joint_q(spec, target)])[:, 7:]))
+    controller.eval_network_input(env.sim)
+    x = wp.to_torch(controller.network_input).clone()
+    source, sign, muscle = (torch.as_tensor(v) for v in network_mirror_map(spec, layout))
+    assert (x[0] - x[1]).abs().max() > 0.1  # the two rows do differ
+    # float32 kinematics, moment arms and passive forces (over the input scale): errors ~1e-6, bound 1e-5.
+    torch.testing.assert_close(x[1], x[0, source] * sign.float(), atol=1e-5, rtol=0)
+    assert torch.equal(source[source], torch.arange(len(source))) and torch.equal(muscle[muscle],
+                                                                                 torch.arange(len(muscle)))
+    assert torch.equal(sign * sign[source], torch.ones_like(sign))
+    controller(env.sim)
+    excitation = env.sim.torch("muscle_excitation")
+    with torch.no_grad():
+        plain = env.network(x)
+        expected = 0.5 * (plain + env.network(x[:, source] * sign.float())[:, muscle])
+    torch.testing.assert_close(excitation, expected, atol=1e-6, rtol=0)
+    torch.testing.assert_close(excitation[1], excitation[0, muscle], atol=1e-5, rtol=0)
+    assert (plain[1] - plain[0, muscle]).abs().max() > 1e-2
+    kept = np.ones(len(layout.entry_dof), bool)
+    kept[0] = False  # the first muscle's first J^T non-zero: its mirror entry stays
+    one_sided = dataclasses.replace(layout, entry_muscle=layout.entry_muscle[kept], entry_dof=layout.entry_dof[kept])
+    with pytest.raises(ValueError, match=rf"muscle {spec.muscle_name[muscle[0]]} on DoF .* has no mirror entry"):
+        network_mirror_map(spec, one_sided)
 
 
 

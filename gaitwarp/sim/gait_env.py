@@ -34,7 +34,7 @@ from .conditions import FIELDS, Conditions
 from .balance import GAIN_NAMES, TUNED_GAINS, BalanceFeedback
 from .muscle_control import MuscleNetworkController
 from .passive_load import holding_offsets
-from .reference_motion import ReferenceMotion, leg_scale, mirror_body_map, mirror_joint_q, mirror_name
+from .reference_motion import ReferenceMotion, leg_scale, mirror_body_map, mirror_dof_map, mirror_name
 from .rotations import torch_heading, torch_quat_rotate, torch_quat_to_matrix, torch_to_heading_frame
 from .simulator import Simulator, SimulatorConfig
 from .spec import MusculoskeletonSpec
@@ -98,6 +98,12 @@ class GaitEnvConfig:
     (0: the network's activations, as Generative GaitNet). On the shipped policy's healthy walk the network misses
     the sagittal leg torques the PD asks by 13 to 25 N m RMS, 30 steps by 4 to 11 (``scripts/muscle_network_gap.py``,
     Session 43)."""
+    muscle_network_mirror_average: bool = False
+    """Average the muscle network with its mirror image every substep (before any refinement), so that mirror
+    states get mirror activations (:class:`~gaitwarp.sim.muscle_control.MuscleNetworkController`); False: the
+    network as it is, as Generative GaitNet. On the shipped policy's healthy walk it takes the network's torque
+    error over all DoFs from 16.1 to 14.5 N m RMS (``scripts/muscle_network_gap.py``, Session 45). With live muscles
+    the regression still fits the network alone, on the rows of the states visited."""
     phase_speed_scale: float = 0.001
     """Policy action -> extra phase per control step [cycles]."""
     pelvis_fall_ratio: float = 0.6
@@ -247,7 +253,8 @@ class GaitEnv(VecEnv):
             torch.cuda.set_stream(wp.stream_to_torch(wp.get_stream(self.sim.device)))
         self.network = network
         self.controller = MuscleNetworkController(self.sim, network, kp_scale=self.config.pd_stiffness_scale,
-                                                  refinement_steps=self.config.muscle_refinement_steps)
+                                                  refinement_steps=self.config.muscle_refinement_steps,
+                                                  mirror_average=self.config.muscle_network_mirror_average)
         kp, kd = wp.to_torch(self.controller.dof_kp)[6:], wp.to_torch(self.controller.dof_kd)[6:]
         led = kp > 0
         if self.config.reference_velocity_damping_joints == "knees":
@@ -398,11 +405,8 @@ class GaitEnv(VecEnv):
             return (body[:, None] * k + torch.arange(k)).flatten(), sign.repeat(B)
 
         # Joint coordinates without the root's 7 (= DoFs without the root's 6): a signed permutation.
-        coordinate_count = self.msm.dof_count + 1
-        matrix = mirror_joint_q(spec, np.eye(coordinate_count))[7:, 7:].T  # row j: output j's signed source
-        source = np.abs(matrix).argmax(1)
-        coordinate = SignedPermutation(torch.as_tensor(source),
-                                       torch.as_tensor(matrix[np.arange(len(source)), source], dtype=torch.float32))
+        source, sign = mirror_dof_map(spec)
+        coordinate = SignedPermutation(torch.as_tensor(source), torch.as_tensor(sign, dtype=torch.float32))
         # Body frames: the mirror image of body m's rotation R is S R S C_b, where C_b = S R_m0^T S R_b0 (zero
         # pose) turns the mirror body's reflected frame into this body's (diag(1, -1, -1) for the sided bodies,
         # whose frames are turned half a revolution about x in the file). The 6-D block holds R's first two columns.

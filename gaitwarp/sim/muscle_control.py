@@ -5,7 +5,8 @@ per substep it computes tau_des = kp (q_target - q) - kd qd, assembles the netwo
 (J^T A, tau_des - J^T P) / 200 in Warp, runs the network with torch on Warp's stream into preallocated
 buffers and copies the activations into ``muscle_excitation``: no host synchronisation and no
 allocation, so the whole control step can be captured in one CUDA graph. :class:`ActivationRefinement` can
-move the network's activations toward the bounded least-squares optimum of the torque it regresses on.
+move the network's activations toward the bounded least-squares optimum of the torque it regresses on; the
+controller can average the network with its mirror image (:func:`network_mirror_map`).
 """
 
 from __future__ import annotations
@@ -19,12 +20,38 @@ from ..kernels import pd
 from ..learn.muscle_net import NETWORK_INPUT_SCALE, MuscleCoordinationNetwork
 from .builder import pd_damping
 from .muscle_layout import MomentArmLayout
-from .spec import JointType
+from .reference_motion import mirror_dof_map, mirror_name
+from .spec import JointType, MusculoskeletonSpec
 
 
 def network_input_size(layout: MomentArmLayout) -> int:
     """Length of the network input row: J^T non-zeros plus rotational DoF (all but the root's 6)."""
     return int(layout.entry_dof.shape[0]) + int(layout.dof_body.shape[0]) - 6
+
+
+def network_mirror_map(spec: MusculoskeletonSpec, layout: MomentArmLayout) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The muscle network's input and output in the mirror image of a state (left <-> right, the lateral DoFs
+    negated, :func:`~gaitwarp.sim.reference_motion.mirror_dof_map`): the mirror state's input row is
+    ``x[..., input_source] * input_sign`` (J^T entry (muscle m, DoF d) read from (mirror m, mirror d) with d's
+    sign; tau_des - J^T P as the DoFs) and a mirror-symmetric coordination gives it ``a[..., muscle_source]``.
+
+    Returns (input_source [N + D - 6] int, input_sign [N + D - 6] of +-1.0, muscle_source [M] int).
+    Raises ``ValueError`` naming a J^T non-zero whose mirror entry is not in ``layout``.
+    """
+    dof_source, dof_sign = mirror_dof_map(spec)
+    names = list(spec.muscle_name)
+    muscle_source = np.array([names.index(mirror_name(n, names)) for n in names])
+    entry_dof = np.asarray(layout.entry_dof) - 6
+    entry = {(int(m), int(d)): e for e, (m, d) in enumerate(zip(layout.entry_muscle, entry_dof))}
+    entry_source = np.empty(len(entry_dof), np.int64)
+    for e, (m, d) in enumerate(zip(layout.entry_muscle, entry_dof)):
+        image = (int(muscle_source[m]), int(dof_source[d]))
+        if image not in entry:
+            raise ValueError(f"MomentArmLayout: muscle {names[m]} on DoF {spec.joint_dof_names[d]} has no mirror "
+                             f"entry ({names[image[0]]} on {spec.joint_dof_names[image[1]]})")
+        entry_source[e] = entry[image]
+    input_source = np.concatenate([entry_source, len(entry_dof) + dof_source])
+    return input_source, np.concatenate([dof_sign[entry_dof], dof_sign]), muscle_source
 
 
 class ActivationRefinement:
@@ -105,9 +132,15 @@ class MuscleNetworkController:
         kp_scale: Multiplier of the skeleton file's PD stiffness for tau_des.
         refinement_steps: :class:`ActivationRefinement` steps after the network each substep (0: the network's
             activations as they are, as Generative GaitNet).
+        mirror_average: Average the network with its mirror image, (f(x) + P f(M x)) / 2 with M and P of
+            :func:`network_mirror_map`, so that a state and its mirror image get mirror activations (before any
+            refinement). The body is left/right symmetric but a network fitted to data need not be: on the shipped
+            policy's healthy walk its activations in a state's mirror image, mapped back, differ from those in the
+            state by 0.133 on average against a mean activation of 0.118 (``scripts/muscle_network_gap.py``).
     """
 
-    def __init__(self, sim, network: MuscleCoordinationNetwork, *, kp_scale: float = 1.0, refinement_steps: int = 0):
+    def __init__(self, sim, network: MuscleCoordinationNetwork, *, kp_scale: float = 1.0, refinement_steps: int = 0,
+                 mirror_average: bool = False):
         msm = sim.msm
         self.sim, self.network = sim, network
         self.device = sim.device
@@ -143,6 +176,16 @@ class MuscleNetworkController:
         self._buffers = network.buffers_for(A, torch_device)
         self.refinement = (ActivationRefinement(sim.msm.moment_arm_layout, A, refinement_steps, torch_device)
                            if refinement_steps > 0 else None)
+        self.mirror = None
+        """(input source, input sign, muscle source) on the torch device if ``mirror_average``, else None."""
+        if mirror_average:
+            source, sign, muscle = network_mirror_map(spec, sim.msm.moment_arm_layout)
+            self.mirror = (torch.as_tensor(source, device=torch_device),
+                           torch.as_tensor(sign, dtype=torch.float32, device=torch_device),
+                           torch.as_tensor(muscle, device=torch_device))
+            self._mirror_input = torch.empty_like(self._input_torch)
+            self._mirror_buffers = network.buffers_for(A, torch_device)
+            self._mirror_activation = torch.empty((A, spec.muscle_count), device=torch_device)
 
     def eval_network_input(self, sim) -> None:
         """tau_des and the network input rows at the current state (J^T A and J^T P must be current)."""
@@ -165,6 +208,12 @@ class MuscleNetworkController:
 
     def _set_excitation(self) -> None:
         activation = self.network.forward_into(self._input_torch, self._buffers)
+        if self.mirror is not None:
+            source, sign, muscle = self.mirror
+            torch.index_select(self._input_torch, 1, source, out=self._mirror_input).mul_(sign)
+            image = self.network.forward_into(self._mirror_input, self._mirror_buffers)
+            torch.index_select(image, 1, muscle, out=self._mirror_activation)
+            activation.add_(self._mirror_activation).mul_(0.5)
         if self.refinement is not None:
             self.refinement(self._input_torch, activation)
         self._excitation.copy_(activation)
