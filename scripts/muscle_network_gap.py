@@ -11,9 +11,10 @@ that DoF (the regression's own clipping: an unreachable demand is no fault of th
 realised minus the asked torque, in the joint's coordinate), the mean |asked| torque there, the error RMS over all
 DoFs, and the mean activation; and for each K the DoFs whose mean realised torque the refinement moves most
 (``largest_mean_torque_changes_Nm``: where a policy trained on the network's torques meets torques it has not
-learnt to expect). The same figures for the network averaged with its mirror image (``network_mirror_averaged``,
-``GaitEnvConfig.muscle_network_mirror_average``), and ``activation_mirror_difference``: the mean |f(x) - P f(M x)|
-over rows and muscles, 0 for a network that gives mirror states mirror activations. Prints one JSON object. With many ``--steps`` the refinement approaches the
+learnt to expect). The same figures for the network averaged with its mirror image
+(``network_mirror_averaged``, ``GaitEnvConfig.muscle_network_mirror_average``), and
+``activation_mirror_difference``: the mean |f(x) - P f(M x)| over rows and muscles, 0 for a network that gives
+mirror states mirror activations. Prints one JSON object. With many ``--steps`` the refinement approaches the
 bounded least-squares optimum of the unclipped ask (what it aims at), so its error is an upper bound on the
 best any activations can do against the clipped one.
 """

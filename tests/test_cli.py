@@ -319,6 +319,7 @@ def test_bench_sim_times_the_refined_substep(spec):
                               mirror_average=True)
     assert result["refinement_steps"] == 20
     assert result["stage_ms"]["full_mirror_averaged"] > 0.0 and result["stage_ms"]["network_mirror_averaged"] > 0.0
+    assert result["diverged_agents"] == 0
     assert 0.0 < result["refined_agent_substeps_per_s"] and result["stage_ms"]["network_refined"] > 0.0
     error = result["refined_torque_error"]
     assert 0.0 < error["refined_rms_Nm"] < error["network_rms_Nm"]

@@ -42,6 +42,9 @@ def network_mirror_map(spec: MusculoskeletonSpec, layout: MomentArmLayout) -> tu
     names = list(spec.muscle_name)
     muscle_source = np.array([names.index(mirror_name(n, names)) for n in names])
     entry_dof = np.asarray(layout.entry_dof) - 6
+    if entry_dof.size and entry_dof.min() < 0:
+        raise ValueError("MomentArmLayout.entry_dof: a muscle entry on the free root's DoF (0 to 5); "
+                         "muscles act on rotational DoFs only")
     entry = {(int(m), int(d)): e for e, (m, d) in enumerate(zip(layout.entry_muscle, entry_dof))}
     entry_source = np.empty(len(entry_dof), np.int64)
     for e, (m, d) in enumerate(zip(layout.entry_muscle, entry_dof)):
@@ -177,7 +180,8 @@ class MuscleNetworkController:
         self.refinement = (ActivationRefinement(sim.msm.moment_arm_layout, A, refinement_steps, torch_device)
                            if refinement_steps > 0 else None)
         self.mirror = None
-        """(input source, input sign, muscle source) on the torch device if ``mirror_average``, else None."""
+        """(input source [N + D - 6] int64, input sign [N + D - 6] float32 +-1, muscle source [M] int64) of
+        :func:`network_mirror_map` on the torch device if ``mirror_average``, else None."""
         if mirror_average:
             source, sign, muscle = network_mirror_map(spec, sim.msm.moment_arm_layout)
             self.mirror = (torch.as_tensor(source, device=torch_device),

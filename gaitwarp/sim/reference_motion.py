@@ -293,7 +293,6 @@ def mirror_joint_q(spec: MusculoskeletonSpec, joint_q: np.ndarray) -> np.ndarray
     return out
 
 
-
 def mirror_dof_map(spec: MusculoskeletonSpec) -> tuple[np.ndarray, np.ndarray]:
     """The mirror image of a vector over the rotational DoFs (joint coordinates without the root's 7, the same as
     DoFs without the root's 6) as a signed permutation: ``mirrored[..., i] = sign[i] * x[..., source[i]]``, read
@@ -301,6 +300,7 @@ def mirror_dof_map(spec: MusculoskeletonSpec) -> tuple[np.ndarray, np.ndarray]:
     matrix = mirror_joint_q(spec, np.eye(_coord_count(spec)))[7:, 7:].T  # row i: output i's signed source
     source = np.abs(matrix).argmax(1)
     return source, matrix[np.arange(len(source)), source]
+
 
 # --- retargeting ---------------------------------------------------------------------------------------
 
