@@ -12,7 +12,8 @@ realised minus the asked torque, in the joint's coordinate), the mean |asked| to
 DoFs, and the mean activation; and for each K the DoFs whose mean realised torque the refinement moves most
 (``largest_mean_torque_changes_Nm``: where a policy trained on the network's torques meets torques it has not
 learnt to expect). The same figures for the network averaged with its mirror image
-(``network_mirror_averaged``, ``GaitEnvConfig.muscle_network_mirror_average``), and
+(``network_mirror_averaged``, ``GaitEnvConfig.muscle_network_mirror_average``, with the DoFs whose mean torque
+it moves most), and
 ``activation_mirror_difference``: the mean |f(x) - P f(M x)| over rows and muscles, 0 for a network that gives
 mirror states mirror activations. Prints one JSON object. With many ``--steps`` the refinement approaches the
 bounded least-squares optimum of the unclipped ask (what it aims at), so its error is an upper bound on the
@@ -108,11 +109,14 @@ def main(argv=None) -> dict:
     with torch.no_grad():
         network = env.network(rows)
         mirror_image = env.network(rows[:, source] * sign.float())[:, muscle]
+    averaged = 0.5 * (network + mirror_image)
     report = {"policy": args.policy, "agents": args.agents, "seconds": args.seconds, "rows": int(rows.shape[0]),
               "network": torque_gap(rows, network, entry_muscle, entry_dof, dofs),
               "activation_mirror_difference": round(float((network - mirror_image).abs().mean()), 4),
-              "network_mirror_averaged": torque_gap(rows, 0.5 * (network + mirror_image), entry_muscle, entry_dof,
-                                                    dofs)}
+              "network_mirror_averaged": {
+                  **torque_gap(rows, averaged, entry_muscle, entry_dof, dofs),
+                  "largest_mean_torque_changes_Nm": largest_mean_changes(rows, network, averaged, entry_muscle,
+                                                                         entry_dof, spec.joint_dof_names)}}
     for k in args.steps:
         refined = network.clone()
         ActivationRefinement(moment_arms, rows.shape[0], k, rows.device)(rows, refined)

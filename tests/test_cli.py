@@ -284,9 +284,10 @@ def test_muscle_network_gap_reports_the_network_against_refined_activations(caps
             dof = figures[name]
             assert all(math.isfinite(v) for v in dof.values())
             assert dof["rms_Nm"] + 0.01 >= abs(dof["mean_Nm"]) and dof["mean_abs_asked_Nm"] > 0.0
-    changes = refined["largest_mean_torque_changes_Nm"]
-    assert len(changes) == 6 and set(changes) <= set(spec.joint_dof_names)
-    assert list(changes.values()) == sorted(changes.values(), key=abs, reverse=True)
+    for changes in (refined["largest_mean_torque_changes_Nm"],
+                    report["network_mirror_averaged"]["largest_mean_torque_changes_Nm"]):
+        assert len(changes) == 6 and set(changes) <= set(spec.joint_dof_names)
+        assert list(changes.values()) == sorted(changes.values(), key=abs, reverse=True)
     with pytest.raises(SystemExit):
         module.main(["--policy", str(cli.SHIPPED_POLICY), "--steps", "0"])
     assert "--steps must be positive, got [0]" in capsys.readouterr().err
