@@ -108,7 +108,7 @@ def main(argv=None) -> dict:
     source, sign, muscle = (torch.as_tensor(x, device=rows.device) for x in network_mirror_map(spec, moment_arms))
     with torch.no_grad():
         network = env.network(rows)
-        mirror_image = env.network(rows[:, source] * sign.float())[:, muscle]
+        mirror_image = env.network(rows[:, source] * sign.to(rows.dtype))[:, muscle]
     averaged = 0.5 * (network + mirror_image)
     report = {"policy": args.policy, "agents": args.agents, "seconds": args.seconds, "rows": int(rows.shape[0]),
               "network": torque_gap(rows, network, entry_muscle, entry_dof, dofs),

@@ -34,7 +34,7 @@ from .conditions import FIELDS, Conditions
 from .balance import GAIN_NAMES, TUNED_GAINS, BalanceFeedback
 from .muscle_control import MuscleNetworkController
 from .passive_load import holding_offsets
-from .reference_motion import ReferenceMotion, leg_scale, mirror_body_map, mirror_dof_map, mirror_name
+from .reference_motion import ReferenceMotion, leg_scale, mirror_body_map, mirror_dof_map, mirror_index
 from .rotations import torch_heading, torch_quat_rotate, torch_quat_to_matrix, torch_to_heading_frame
 from .simulator import Simulator, SimulatorConfig
 from .spec import MusculoskeletonSpec
@@ -424,7 +424,7 @@ class GaitEnv(VecEnv):
         blocks.append((coordinate.index, coordinate.sign))
         for f in FIELDS:
             names = self.msm.condition_layout.column_names[f]
-            image = [names.index(mirror_name(n, names)) for n in names]
+            image = mirror_index(names).tolist()
             lo, hi = self._condition_lo[f].cpu(), self._condition_hi[f].cpu()
             # The observed columns (the conditioned muscles of the muscle fields), each read from its image's.
             kept = self._muscle_columns[f].tolist() if f in self._muscle_columns else list(range(len(names)))

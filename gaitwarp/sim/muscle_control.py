@@ -20,13 +20,23 @@ from ..kernels import pd
 from ..learn.muscle_net import NETWORK_INPUT_SCALE, MuscleCoordinationNetwork
 from .builder import pd_damping
 from .muscle_layout import MomentArmLayout
-from .reference_motion import mirror_dof_map, mirror_name
+from .reference_motion import mirror_dof_map, mirror_index
 from .spec import JointType, MusculoskeletonSpec
 
 
 def network_input_size(layout: MomentArmLayout) -> int:
     """Length of the network input row: J^T non-zeros plus rotational DoF (all but the root's 6)."""
     return int(layout.entry_dof.shape[0]) + int(layout.dof_body.shape[0]) - 6
+
+
+def entry_rotational_dof(layout: MomentArmLayout) -> np.ndarray:
+    """Each J^T non-zero's DoF among the rotational ones (``entry_dof`` less the root's 6), [N] int32.
+    Raises ``ValueError`` for an entry on the free root's DoFs."""
+    dof = np.asarray(layout.entry_dof, np.int32) - 6
+    if dof.size and dof.min() < 0:
+        raise ValueError("MomentArmLayout.entry_dof: a muscle entry on the free root's DoF (0 to 5); "
+                         "muscles act on rotational DoFs only")
+    return dof
 
 
 def network_mirror_map(spec: MusculoskeletonSpec, layout: MomentArmLayout) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -40,11 +50,8 @@ def network_mirror_map(spec: MusculoskeletonSpec, layout: MomentArmLayout) -> tu
     """
     dof_source, dof_sign = mirror_dof_map(spec)
     names = list(spec.muscle_name)
-    muscle_source = np.array([names.index(mirror_name(n, names)) for n in names])
-    entry_dof = np.asarray(layout.entry_dof) - 6
-    if entry_dof.size and entry_dof.min() < 0:
-        raise ValueError("MomentArmLayout.entry_dof: a muscle entry on the free root's DoF (0 to 5); "
-                         "muscles act on rotational DoFs only")
+    muscle_source = mirror_index(names)
+    entry_dof = entry_rotational_dof(layout)
     entry = {(int(m), int(d)): e for e, (m, d) in enumerate(zip(layout.entry_muscle, entry_dof))}
     entry_source = np.empty(len(entry_dof), np.int64)
     for e, (m, d) in enumerate(zip(layout.entry_muscle, entry_dof)):
@@ -78,19 +85,16 @@ class ActivationRefinement:
     """
 
     def __init__(self, layout: MomentArmLayout, agents: int, steps: int, device: torch.device):
-        entry_rotational_dof = np.asarray(layout.entry_dof, np.int32) - 6
-        if entry_rotational_dof.size and entry_rotational_dof.min() < 0:
-            raise ValueError("MomentArmLayout.entry_dof: a muscle entry on the free root's DoF (0 to 5); "
-                             "muscles act on rotational DoFs only")
+        rotational_dof = entry_rotational_dof(layout)
         self.muscles, self.dofs = int(layout.muscle_dof_start.shape[0]) - 1, int(layout.dof_body.shape[0]) - 6
-        self.entries = int(entry_rotational_dof.shape[0])
+        self.entries = int(rotational_dof.shape[0])
         self.device = wp.device_from_torch(device)
         # The entries come grouped by muscle (columns of J^T A); the residual sums them by DoF (rows).
-        dof_entry = np.argsort(entry_rotational_dof, kind="stable").astype(np.int32)
-        dof_entry_start = np.concatenate([[0], np.cumsum(np.bincount(entry_rotational_dof, minlength=self.dofs))])
+        dof_entry = np.argsort(rotational_dof, kind="stable").astype(np.int32)
+        dof_entry_start = np.concatenate([[0], np.cumsum(np.bincount(rotational_dof, minlength=self.dofs))])
         self.muscle_entry_start = wp.array(np.asarray(layout.muscle_dof_start, np.int32), dtype=int, device=self.device)
         self.entry_muscle = wp.array(np.asarray(layout.entry_muscle, np.int32), dtype=int, device=self.device)
-        self.entry_rotational_dof = wp.array(entry_rotational_dof, dtype=int, device=self.device)
+        self.entry_rotational_dof = wp.array(rotational_dof, dtype=int, device=self.device)
         self.dof_entry = wp.array(dof_entry, dtype=int, device=self.device)
         self.dof_entry_start = wp.array(dof_entry_start.astype(np.int32), dtype=int, device=self.device)
         self.momentum = []

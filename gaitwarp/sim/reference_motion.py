@@ -245,14 +245,18 @@ def mirror_name(name: str, names: list[str]) -> str:
     return name
 
 
+def mirror_index(names: list[str]) -> np.ndarray:
+    """Index of each name's left/right counterpart among ``names`` (:func:`mirror_name`), [len(names)] int."""
+    return np.array([names.index(mirror_name(name, names)) for name in names], dtype=np.int64)
+
+
 def mirror_body_map(spec: MusculoskeletonSpec) -> np.ndarray:
     """Index of each body's mirror image (left <-> right by :func:`mirror_name`), [B], int.
 
     Raises ``ValueError`` if a mirrored pair's joint origins are not reflections of each other (x -> -x)
     within 1 mm, or a self-mirrored body's joint is off the midline.
     """
-    names = list(spec.body_name)
-    out = np.array([names.index(mirror_name(name, names)) for name in names])
+    out = mirror_index(list(spec.body_name))
     reflected = spec.joint_position[out] @ MIRROR
     bad = np.flatnonzero(np.linalg.norm(reflected - spec.joint_position, axis=1) > 1e-3)
     if bad.size:
