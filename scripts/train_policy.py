@@ -28,8 +28,8 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
 
 from gaitwarp.learn.checkpoint import load_checkpoint  # noqa: E402
-from gaitwarp.learn.policy_io import (actor_critic_from_config, load_muscle_network, load_policy,  # noqa: E402
-                                     save_policy)
+from gaitwarp.learn.policy_io import (actor_critic_from_config, insert_observation_inputs,  # noqa: E402
+                                     load_muscle_network, load_policy, save_policy)
 from gaitwarp.learn.muscle_net import MuscleCoordinationNetwork  # noqa: E402
 from gaitwarp.learn.muscle_training import MuscleNetworkTrainer, MuscleTrainingConfig  # noqa: E402
 from gaitwarp.learn.ppo import PPOConfig, Trainer, TrainerConfig  # noqa: E402
@@ -188,7 +188,8 @@ def main(argv=None):
                         help="initial log std of the actions (0: std 1 = 0.04 rad of residual, as Generative GaitNet)")
     parser.add_argument("--init-from", default=None,
                         help="a policy.pt export to start a new run from (e.g. assets/policy/policy.pt), when "
-                             "<run> has no checkpoint yet")
+                             "<run> has no checkpoint yet; with --env heading_observation=true, a file trained "
+                             "without the heading gets zero weights on the two heading inputs")
     parser.add_argument("--init-muscles-only", action="store_true",
                         help="with --init-from: take only its muscle network; the policy and value start afresh at "
                              "iteration 0 (e.g. for env options its residuals were not trained with)")
@@ -282,6 +283,11 @@ def main(argv=None):
         if args.init_muscles_only:
             print(f"started from the muscle network of {args.init_from}, a fresh policy", flush=True)
         else:
+            if env.heading_columns is not None and not base["heading_observation"]:
+                # A policy trained without the heading continues with it: zero weights on the two new inputs.
+                init = insert_observation_inputs(init, args.init_from, env.heading_columns.start, 2)
+                print(f"{args.init_from} was trained without the heading observed: its first layers take the "
+                      f"two heading inputs with zero weights", flush=True)
             trainer.actor_critic.load_state_dict(load_policy(init, args.init_from, env.num_obs, env.num_actions,
                                                              torch_device).state_dict())
             trainer.iteration = int(init["iteration"])

@@ -443,6 +443,16 @@ def test_a_run_from_the_shipped_weights_keeps_their_observation_and_a_fresh_poli
     continued = load_checkpoint(str(tmp_path / "continued" / "policy.pt"))
     assert continued["num_obs"] == shipped["num_obs"] and continued["env_config"]["heading_observation"] is False
     assert continued["iteration"] > shipped["iteration"]
+    # Continued with the heading observed: the weights widened by two zero columns, then a couple of small updates.
+    cli.main(args + ["--env", "heading_observation=true", "--run", str(tmp_path / "heading")])
+    heading = load_checkpoint(str(tmp_path / "heading" / "policy.pt"))
+    assert heading["num_obs"] == shipped["num_obs"] + 2 and heading["env_config"]["heading_observation"] is True
+    assert heading["iteration"] > shipped["iteration"]
+    columns = 23 * 15 + 2  # the heading's place in the observation, after the bodies and the phase
+    before, after = shipped["policy"]["actor.0.weight"].float(), heading["policy"]["actor.0.weight"].float()
+    kept = torch.cat([after[:, :columns], after[:, columns + 2:]], 1)
+    assert (kept - before).abs().max() < 0.1 * before.abs().max()
+    assert after[:, columns:columns + 2].abs().max() < 0.1 * before.abs().max()
     cli.main(args + ["--init-muscles-only", "--run", str(tmp_path / "fresh")])
     fresh = load_checkpoint(str(tmp_path / "fresh" / "policy.pt"))
     assert fresh["num_obs"] == shipped["num_obs"] + 2 and fresh["env_config"]["heading_observation"] is True

@@ -364,7 +364,8 @@ def test_heading_observation_is_the_pelvis_yaw_and_the_rest_is_heading_invariant
                   joint_qd=torch.tensor(qd, dtype=torch.float32))
     env.sim.eval_jacobians()
     obs = env._observation()
-    heading = slice(23 * 15 + 2, 23 * 15 + 4)  # after the bodies and the phase
+    heading = env.heading_columns
+    assert heading == slice(23 * 15 + 2, 23 * 15 + 4)  # after the bodies and the phase
     forward = quat_rotate(np.concatenate([q, turned])[:, 3:7], np.array([0.0, 0.0, 1.0]))
     yaw = np.arctan2(forward[:, 0], forward[:, 2])  # the pelvis +z's direction from world +z
     assert abs(yaw[1] - yaw[0] - 0.7) < 1e-6 and abs(yaw[0]) > 0.1
@@ -374,6 +375,44 @@ def test_heading_observation_is_the_pelvis_yaw_and_the_rest_is_heading_invariant
     rest[heading] = False
     assert obs[0, rest].abs().max() > 0.5
     torch.testing.assert_close(obs[1, rest], obs[0, rest], atol=1e-4, rtol=0)
+
+
+def test_a_policy_trained_without_the_heading_continues_with_it_unchanged(spec, reference, tmp_path):
+    """train_policy.py --init-from a file trained without the heading, with --env heading_observation=true:
+    the widened policy's actions and values on the wider observation are the file's on its own, and the new
+    inputs sit where the environment puts the heading (inserted before the phase they change the actions)."""
+    from gaitwarp.learn.checkpoint import load_checkpoint
+    from gaitwarp.learn.policy_io import insert_observation_inputs, load_policy, save_policy
+    from gaitwarp.learn.ppo import ActorCritic, ActorCriticConfig
+
+    narrow_env, wide_env = (_env(spec, reference, heading_observation=h) for h in (False, True))
+    assert narrow_env.heading_columns is None
+    narrow, wide = narrow_env.reset(), wide_env.reset()
+    heading = wide_env.heading_columns
+    torch.testing.assert_close(torch.cat([wide[:, :heading.start], wide[:, heading.stop:]], 1), narrow,
+                               atol=0, rtol=0)
+    torch.manual_seed(2)
+    config = ActorCriticConfig(actor_hidden=(64, 64), critic_hidden=(64, 64), actor_output_gain=1.0)
+    policy = ActorCritic(narrow_env.num_obs, narrow_env.num_actions, config)
+    policy.update_normalization(narrow + 0.3 * torch.randn(50, *narrow.shape))
+    path = tmp_path / "policy.pt"
+    save_policy(str(path), policy, dataclasses.asdict(config), narrow_env.network, narrow_env.num_obs,
+                narrow_env.num_actions)
+    payload = load_checkpoint(str(path))
+    stored = load_policy(payload, str(path), narrow_env.num_obs, narrow_env.num_actions, "cpu")
+
+    def widened(at):
+        return load_policy(insert_observation_inputs(payload, str(path), at, 2), str(path), wide_env.num_obs,
+                           wide_env.num_actions, "cpu")
+
+    with torch.no_grad():
+        grown = widened(heading.start)
+        torch.testing.assert_close(grown.act_inference(wide), stored.act_inference(narrow), atol=1e-5, rtol=0)
+        torch.testing.assert_close(grown.value(wide), stored.value(narrow), atol=1e-5, rtol=0)
+        shifted = widened(heading.start - 2)  # before the phase instead of after it
+        assert (shifted.act_inference(wide) - stored.act_inference(narrow)).abs().max() > 1e-3
+    with pytest.raises(ValueError, match="cannot insert 2 observations before column 999"):
+        insert_observation_inputs(payload, str(path), 999, 2)
 
 
 def _mirror_pair(spec, reference, **config):

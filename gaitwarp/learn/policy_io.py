@@ -7,6 +7,8 @@ actions change by about 1e-3 of their scale (``tests/test_ppo.py``)."""
 
 from __future__ import annotations
 
+import torch
+
 from .checkpoint import load_checkpoint, save_checkpoint
 from .muscle_net import MuscleCoordinationNetwork
 from .ppo import ActorCritic, ActorCriticConfig
@@ -83,3 +85,25 @@ def replace_muscle_network(policy_path: str, muscles_path: str, out_path: str) -
                                                  f"{muscles_path} (iteration {donor['iteration']})")
     save_checkpoint(out_path, payload)
     return payload
+
+
+def insert_observation_inputs(payload: dict, path: str, at: int, count: int) -> dict:
+    """A copy of a ``train_policy.py`` export whose policy and value read ``count`` more observations, inserted
+    before column ``at``: the first layers' weights on them are 0 and the normaliser takes them as they are
+    (mean 0, variance 1, which later updates move), so on the wider observation the copy's actions and values
+    are the file's on the narrower one. For continuing a policy trained before an observation term existed
+    (``GaitEnvConfig.heading_observation``) with it; training then learns the new weights."""
+    _check_export(payload, path)
+    if not 0 <= at <= payload["num_obs"] or count < 1:
+        raise ValueError(f"{path}: cannot insert {count} observations before column {at} of {payload['num_obs']}")
+    state = dict(payload["policy"])
+    for net in ("actor", "critic"):
+        weight = state[f"{net}.0.weight"]  # [hidden, observations]
+        state[f"{net}.0.weight"] = torch.cat([weight[:, :at], weight.new_zeros(weight.shape[0], count),
+                                              weight[:, at:]], dim=1)
+    for name, fill in (("mean", 0.0), ("var", 1.0)):
+        key = f"obs_normalizer.{name}"
+        if key in state:
+            stat = state[key]
+            state[key] = torch.cat([stat[:at], stat.new_full((count,), fill), stat[at:]])
+    return {**payload, "policy": state, "num_obs": payload["num_obs"] + count}

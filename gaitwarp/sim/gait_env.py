@@ -365,6 +365,16 @@ class GaitEnv(VecEnv):
         return torch.cat(parts, dim=1)
 
     # --- observation ---------------------------------------------------------------------------------------
+    @property
+    def heading_columns(self) -> slice | None:
+        """The observation's (sin, cos) of the pelvis heading, after the bodies' 15 entries each (position,
+        6-D rotation, linear and angular velocity) and the phase's two; None without
+        ``config.heading_observation``."""
+        if not self.config.heading_observation:
+            return None
+        start = 15 * self.msm.body_count + 2
+        return slice(start, start + 2)
+
     def _observation(self) -> torch.Tensor:
         body_q, body_qd = self.sim.torch("body_q"), self.sim.torch("body_qd")
         cos, sin = torch_heading(body_q[:, 0, 3:7])
