@@ -283,9 +283,10 @@ def main(argv=None):
         if args.init_muscles_only:
             print(f"started from the muscle network of {args.init_from}, a fresh policy", flush=True)
         else:
-            if env.heading_columns is not None and not base["heading_observation"]:
-                # A policy trained without the heading continues with it: zero weights on the two new inputs.
-                init = insert_observation_inputs(init, args.init_from, env.heading_columns.start, 2)
+            heading = env.heading_columns
+            if heading is not None and not base["heading_observation"]:
+                # A policy trained without the heading continues with it: zero weights on the new inputs.
+                init = insert_observation_inputs(init, args.init_from, heading.start, heading.stop - heading.start)
                 print(f"{args.init_from} was trained without the heading observed: its first layers take the "
                       f"two heading inputs with zero weights", flush=True)
             trainer.actor_critic.load_state_dict(load_policy(init, args.init_from, env.num_obs, env.num_actions,
