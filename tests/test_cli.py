@@ -429,34 +429,46 @@ def test_env_options_parse_booleans_and_policies_from_before_the_per_agent_curri
     assert GaitEnvConfig().heading_observation is True  # a run from the defaults observes it
 
 
-def test_a_run_from_the_shipped_weights_keeps_their_observation_and_a_fresh_policy_observes_the_heading(tmp_path):
-    """The shipped file was trained before the heading observation: a run from its weights must observe what it
-    did, and a fresh policy on its muscle network observes the heading, as new policies do."""
+def test_a_run_from_a_policy_file_keeps_its_observation_and_options_unless_told_to_observe_the_heading(tmp_path):
+    """A run from a file's weights observes what that file's run did, with its options; from a file trained
+    without the heading, ``--env heading_observation=true`` widens its first layers by two zero columns; a fresh
+    policy on a file's muscle network observes the heading, as new policies do. The narrow file is made here (a
+    fresh policy told not to observe the heading), so the test holds whichever observation the shipped file has."""
     from gaitwarp.learn.checkpoint import load_checkpoint
 
-    shipped = load_checkpoint(str(cli.SHIPPED_POLICY))
-    assert "heading_observation" not in shipped["env_config"]
     args = ["train", "--device", "cpu", "--envs", "2", "--minutes", "0.02", "--steps-per-env", "2",
-            "--muscle-buffer", "100", "--muscle-warmup", "2", "--no-progress", "--freeze-muscles",
-            "--init-from", str(cli.SHIPPED_POLICY)]
-    cli.main(args + ["--run", str(tmp_path / "continued")])
-    continued = load_checkpoint(str(tmp_path / "continued" / "policy.pt"))
-    assert continued["num_obs"] == shipped["num_obs"] and continued["env_config"]["heading_observation"] is False
-    assert continued["iteration"] > shipped["iteration"]
-    # Continued with the heading observed: the weights widened by two zero columns, then a couple of small updates.
-    cli.main(args + ["--env", "heading_observation=true", "--run", str(tmp_path / "heading")])
+            "--muscle-buffer", "100", "--muscle-warmup", "2", "--no-progress", "--freeze-muscles"]
+    shipped = load_checkpoint(str(cli.SHIPPED_POLICY))
+    cli.main(args + ["--init-from", str(cli.SHIPPED_POLICY), "--run", str(tmp_path / "shipped")])
+    continued = load_checkpoint(str(tmp_path / "shipped" / "policy.pt"))
+    assert continued["num_obs"] == shipped["num_obs"] and continued["iteration"] > shipped["iteration"]
+    assert all(continued["env_config"][key] == value for key, value in shipped["env_config"].items())
+
+    cli.main(args + ["--init-from", str(cli.SHIPPED_POLICY), "--init-muscles-only", "--env", "heading_observation=false",
+                     "--env", "pose_weight=3", "--run", str(tmp_path / "narrow")])
+    narrow_path = str(tmp_path / "narrow" / "policy.pt")
+    narrow = load_checkpoint(narrow_path)
+    assert narrow["env_config"]["heading_observation"] is False and narrow["env_config"]["pose_weight"] == 3
+    cli.main(args + ["--init-from", narrow_path, "--run", str(tmp_path / "narrow_continued")])
+    narrow_continued = load_checkpoint(str(tmp_path / "narrow_continued" / "policy.pt"))
+    assert narrow_continued["num_obs"] == narrow["num_obs"] and narrow_continued["iteration"] > narrow["iteration"]
+    assert narrow_continued["env_config"]["heading_observation"] is False
+    # Continued with the heading observed: the weights widened by two zero columns, then a few updates at a
+    # fixed small learning rate (a fresh policy's first updates at the adaptive one move it by a sixth of its size).
+    cli.main(args + ["--init-from", narrow_path, "--env", "heading_observation=true", "--learning-rate", "1e-6",
+                     "--desired-kl", "0", "--run", str(tmp_path / "heading")])
     heading = load_checkpoint(str(tmp_path / "heading" / "policy.pt"))
-    assert heading["num_obs"] == shipped["num_obs"] + 2 and heading["env_config"]["heading_observation"] is True
-    assert heading["iteration"] > shipped["iteration"]
+    assert heading["num_obs"] == narrow["num_obs"] + 2 and heading["env_config"]["heading_observation"] is True
+    assert heading["iteration"] > narrow["iteration"] and heading["env_config"]["pose_weight"] == 3
     columns = 23 * 15 + 2  # the heading's place in the observation, after the bodies and the phase
-    before, after = shipped["policy"]["actor.0.weight"].float(), heading["policy"]["actor.0.weight"].float()
+    before, after = narrow["policy"]["actor.0.weight"].float(), heading["policy"]["actor.0.weight"].float()
     kept = torch.cat([after[:, :columns], after[:, columns + 2:]], 1)
     assert (kept - before).abs().max() < 0.1 * before.abs().max()
     assert after[:, columns:columns + 2].abs().max() < 0.1 * before.abs().max()
-    cli.main(args + ["--init-muscles-only", "--run", str(tmp_path / "fresh")])
+    cli.main(args + ["--init-from", narrow_path, "--init-muscles-only", "--run", str(tmp_path / "fresh")])
     fresh = load_checkpoint(str(tmp_path / "fresh" / "policy.pt"))
-    assert fresh["num_obs"] == shipped["num_obs"] + 2 and fresh["env_config"]["heading_observation"] is True
-    assert fresh["env_config"]["pose_weight"] == shipped["env_config"]["pose_weight"]  # the file's other options
+    assert fresh["num_obs"] == narrow["num_obs"] + 2 and fresh["env_config"]["heading_observation"] is True
+    assert fresh["env_config"]["pose_weight"] == 3  # the file's other options
 
 
 def test_a_run_continues_the_fresh_run_g3_from_its_weights(tmp_path):
