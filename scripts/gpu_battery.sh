@@ -45,8 +45,10 @@ case "$step" in
     res="$out/run${name:+-$name}"
     extra=("${@:5}")
     if [ -n "$name" ]; then
+      # Seeded from the cache this shell would use (WARP_CACHE_PATH if set, else Warp's default).
+      seed_cache=${WARP_CACHE_PATH:-$HOME/.cache/warp}
       export WARP_CACHE_PATH=/tmp/warpcache-$name
-      [ -d "$WARP_CACHE_PATH" ] || [ ! -d ~/.cache/warp ] || cp -r ~/.cache/warp "$WARP_CACHE_PATH"
+      [ -d "$WARP_CACHE_PATH" ] || [ ! -d "$seed_cache" ] || cp -r "$seed_cache" "$WARP_CACHE_PATH"
     fi
     mkdir -p "$run" "$res"
     carried=runs/${name:-gait}
