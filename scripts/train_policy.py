@@ -286,9 +286,10 @@ def main(argv=None):
             heading = env.heading_columns
             if heading is not None and not base["heading_observation"]:
                 # A policy trained without the heading continues with it: zero weights on the new inputs.
-                init = insert_observation_inputs(init, args.init_from, heading.start, heading.stop - heading.start)
+                count = heading.stop - heading.start
+                init = insert_observation_inputs(init, args.init_from, heading.start, count)
                 print(f"{args.init_from} was trained without the heading observed: its first layers take the "
-                      f"two heading inputs with zero weights", flush=True)
+                      f"{count} heading inputs with zero weights", flush=True)
             trainer.actor_critic.load_state_dict(load_policy(init, args.init_from, env.num_obs, env.num_actions,
                                                              torch_device).state_dict())
             trainer.iteration = int(init["iteration"])
