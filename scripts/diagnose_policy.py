@@ -29,11 +29,13 @@ PD tracking on that cycle too); the replay of the training's episodes keeps the 
 bodies it splits the right hip's, knee's and ankle's PD targets into the reference cycle's angle, the policy's
 residual and the balance feedback, with the joint's own angle, by twentieths of the cycle from the right heel
 strike on the reference's phase (``right_leg_deg_by_cycle_twentieth``, clinical degrees: whether a joint lags
-its target or the target itself is late), and the torque the PD asks of each of those joints against the one its
+its target or the target itself is late; ``right_leg_lag_percent_of_cycle``, by circular cross-correlation of
+those bins: how far the target runs ahead of the reference, the angle behind its target and behind the
+reference), and the torque the PD asks of each of those joints against the one its
 muscles give (``right_leg_torque_Nm_by_cycle_twentieth``, in the same clinical sense: whether the muscles deliver). It also counts, per hidden layer of the policy's
 and the value's MLP, the share of units live on the healthy bodies' start observations (``policy_live_units``,
 :meth:`ActorCritic.live_units`): a layer at 0 leaves actions that do not depend on the state (Session 36 of
-reports/policy_training.md). Prints one JSON object.
+reports/policy_training.md). Prints one JSON object, and writes it to ``--out`` if given.
 """
 
 from __future__ import annotations
@@ -94,6 +96,28 @@ def right_leg_parts(env, actions: torch.Tensor) -> torch.Tensor:
         rows.append(sign * torch.rad2deg(torch.stack([reference_q[:, c], residual[:, c - 7], feedback[:, c - 7],
                                                       q[:, c]], 1)))
     return torch.stack(rows, 1)
+
+
+def percent_of_cycle_behind(lagging: list[float], leading: list[float], upsample: int = 100) -> float:
+    """How far the cyclic curve ``lagging`` trails ``leading`` [% of the cycle], both sampled at the same evenly
+    spaced phases [bins]: the shift d maximising the circular cross-correlation of the mean-free curves, linearly
+    interpolated ``upsample`` times finer (the bins alone resolve only 5 % for twentieths), so that lagging(t) ~
+    leading(t - d); negative when ``lagging`` leads, in (-50, 50]."""
+    bins = len(leading)
+    fine = torch.arange(bins * upsample, dtype=torch.float64) / upsample
+
+    def resampled(curve):
+        closed = torch.tensor(list(curve) + [curve[0]], dtype=torch.float64)
+        below = fine.floor().long()
+        x = closed[below] + (fine - below) * (closed[below + 1] - closed[below])
+        return x - x.mean()
+
+    a, b = torch.fft.rfft(resampled(lagging)), torch.fft.rfft(resampled(leading))
+    correlation = torch.fft.irfft(a * b.conj(), n=bins * upsample)  # [k] = sum_t lagging(t + k) leading(t)
+    shift = int(correlation.argmax())
+    if shift > bins * upsample // 2:
+        shift -= bins * upsample
+    return 100.0 * shift / (bins * upsample)
 
 
 LEG_TORQUES = ("desired", "muscles")
@@ -208,6 +232,7 @@ def main(argv=None):
     parser.add_argument("--seconds", type=float, default=2.0)
     parser.add_argument("--env", action="append", default=[], metavar="KEY=VALUE",
                         help="GaitEnvConfig option to run with instead of the policy's own (repeatable)")
+    parser.add_argument("--out", default=None, help="also write the JSON report here (atomically)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = parser.parse_args(argv)
     if not os.path.isfile(args.policy):
@@ -260,6 +285,14 @@ def main(argv=None):
             report["mean_abs_residual_rad"] = float(magnitude.mean()) * env.config.residual_scale
             report["right_leg_deg_by_cycle_twentieth"] = {
                 joint: {part: parts[part] for part in LEG_PARTS} for joint, parts in leg.items()}
+            report["right_leg_lag_percent_of_cycle"] = {}
+            for joint, parts in leg.items():
+                target = [sum(parts[part][b] for part in ("reference", "residual", "feedback"))
+                          for b in range(len(parts["reference"]))]
+                report["right_leg_lag_percent_of_cycle"][joint] = {
+                    "target_ahead_of_reference": percent_of_cycle_behind(parts["reference"], target),
+                    "angle_behind_target": percent_of_cycle_behind(parts["actual"], target),
+                    "angle_behind_reference": percent_of_cycle_behind(parts["actual"], parts["reference"])}
             report["right_leg_torque_Nm_by_cycle_twentieth"] = {
                 joint: {torque: parts[torque] for torque in LEG_TORQUES} for joint, parts in leg.items()}
             actor, critic = policy.live_units(env.reset())
@@ -273,7 +306,13 @@ def main(argv=None):
         spec, env.reference, phase, steps, device=args.device).float().mean()) * env.control_dt
     report["training_episodes_falls_per_agent_s"] = training_falls_per_agent_s(
         args.policy, spec, reference, layout, 2 * args.agents, 2 * args.seconds, args.device)
-    print(json.dumps(report, indent=1))
+    text = json.dumps(report, indent=1)
+    print(text)
+    if args.out:
+        tmp = args.out + ".tmp"
+        with open(tmp, "w") as f:
+            f.write(text + "\n")
+        os.replace(tmp, args.out)
 
 
 if __name__ == "__main__":

@@ -326,6 +326,23 @@ def test_bench_sim_times_the_refined_substep(spec):
     assert 0.0 < error["refined_rms_Nm"] < error["network_rms_Nm"]
 
 
+def test_percent_of_cycle_behind_reads_a_known_shift_of_a_cyclic_curve():
+    """A curve sampled at twentieths of the cycle and shifted by a known fraction: the lag between the bins is
+    found to the upsampling's resolution, signed (a lead is negative), and across the cycle's wrap."""
+    import math
+
+    module = load_script("diagnose_policy")
+
+    def curve(shift):  # a gait-like curve with two harmonics, delayed by ``shift`` of the cycle
+        return [math.sin(2 * math.pi * (i / 20 - shift)) + 0.5 * math.cos(4 * math.pi * (i / 20 - shift))
+                for i in range(20)]
+
+    for shift in (0.0, 0.075, 0.23, -0.12):
+        assert module.percent_of_cycle_behind(curve(shift), curve(0.0)) == pytest.approx(100 * shift, abs=0.3)
+        assert module.percent_of_cycle_behind(curve(0.0), curve(shift)) == pytest.approx(-100 * shift, abs=0.3)
+    assert module.percent_of_cycle_behind(curve(0.95), curve(0.0)) == pytest.approx(-5.0, abs=0.3)
+
+
 def test_right_leg_parts_add_up_to_the_targets_the_step_sets():
     """reference + residual + feedback of diagnose_policy's split of the right hip, knee and ankle is the PD
     target GaitEnv.step sets, and ``actual`` the joint's angle before the step."""
