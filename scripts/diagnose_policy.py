@@ -26,16 +26,16 @@ where it binds most, ``<name>_residuals_at_clip_top_dofs``). ``--env KEY=VALUE``
 residuals with that :class:`GaitEnvConfig` option instead of the policy's own (e.g.
 ``--env balance_feedback=1``, ``--env stance_ankle_feedback=0``; ``--env reference_sagittal=bvh`` runs the ideal
 PD tracking on that cycle too); the replay of the training's episodes keeps the policy's own. For the healthy
-bodies it splits the right hip's, knee's and ankle's PD targets into the reference cycle's angle, the policy's
-residual and the balance feedback, with the joint's own angle, by twentieths of the cycle from the right heel
-strike on the reference's phase (``right_leg_deg_by_cycle_twentieth``, clinical degrees: whether a joint lags
-its target or the target itself is late; ``right_leg_lag_percent_of_cycle``, by circular cross-correlation of
-those bins: how far the target runs ahead of the reference, the angle behind its target and behind the
-reference), and the torque the PD asks of each of those joints against the one its
-muscles give (``right_leg_torque_Nm_by_cycle_twentieth``, in the same clinical sense: whether the muscles deliver). It also counts, per hidden layer of the policy's
-and the value's MLP, the share of units live on the healthy bodies' start observations (``policy_live_units``,
-:meth:`ActorCritic.live_units`): a layer at 0 leaves actions that do not depend on the state (Session 36 of
-reports/policy_training.md). Prints one JSON object, and writes it to ``--out`` if given.
+bodies it splits the right hip's, knee's and ankle's PD targets into the reference cycle's angle, its lead by
+``reference_velocity_damping``, the policy's residual and the balance feedback, with the joint's own angle, by
+twentieths of the cycle from the right heel strike on the reference's phase (``right_leg_deg_by_cycle_twentieth``,
+clinical degrees: whether a joint lags its target or the target itself is late; ``right_leg_lag_percent_of_cycle``,
+by circular cross-correlation of those bins: how far the target runs ahead of the reference, the angle behind its
+target and behind the reference), and the torque the PD asks of each of those joints against the one its muscles
+give (``right_leg_torque_Nm_by_cycle_twentieth``, in the same clinical sense: whether the muscles deliver). It
+also counts, per hidden layer of the policy's and the value's MLP, the share of units live on the healthy bodies'
+start observations (``policy_live_units``, :meth:`ActorCritic.live_units`): a layer at 0 leaves actions that do
+not depend on the state (Session 36 of reports/policy_training.md). Prints one JSON object, and writes it to ``--out`` if given.
 """
 
 from __future__ import annotations
@@ -79,22 +79,26 @@ def fall_directions(offset: torch.Tensor, fell: torch.Tensor) -> dict[str, int]:
             "sideways": int((fell & ~forward).sum()), "upright": int((~fell).sum())}
 
 
-LEG_PARTS = ("reference", "residual", "feedback", "actual")
-"""A joint's PD target is reference + residual + feedback; ``actual`` is its angle (all clinical deg)."""
+LEG_PARTS = ("reference", "lead", "residual", "feedback", "actual")
+"""A joint's PD target is reference + lead + residual + feedback (``lead``: ``reference_velocity_damping``'s, 0
+without); ``actual`` is its angle (all clinical deg)."""
+
+TARGET_PARTS = LEG_PARTS[:-1]
+"""The parts that add up to the PD target."""
 
 
 def right_leg_parts(env, actions: torch.Tensor) -> torch.Tensor:
     """The right hip's, knee's and ankle's (:data:`SAGITTAL`'s order) target parts (``GaitEnv.pd_target_parts``)
     and angles (:data:`LEG_PARTS`, clinical [deg]) before the control step that takes ``actions`` [A, actions],
-    [A, 3, 4]."""
+    [A, 3, 5]."""
     columns = sagittal_coordinates(env.spec, "R")
-    reference_q, residual, feedback = env.pd_target_parts(env.clip_actions(actions))
+    reference_q, lead, residual, feedback = env.pd_target_parts(env.clip_actions(actions))
     q = env.sim.torch("joint_q")
     rows = []
     for joint, (_, sign, _) in SAGITTAL.items():
         c = columns[joint]
-        rows.append(sign * torch.rad2deg(torch.stack([reference_q[:, c], residual[:, c - 7], feedback[:, c - 7],
-                                                      q[:, c]], 1)))
+        rows.append(sign * torch.rad2deg(torch.stack([reference_q[:, c], lead[:, c - 7], residual[:, c - 7],
+                                                      feedback[:, c - 7], q[:, c]], 1)))
     return torch.stack(rows, 1)
 
 
@@ -287,7 +291,7 @@ def main(argv=None):
                 joint: {part: parts[part] for part in LEG_PARTS} for joint, parts in leg.items()}
             report["right_leg_lag_percent_of_cycle"] = {}
             for joint, parts in leg.items():
-                target = [sum(parts[part][b] for part in ("reference", "residual", "feedback"))
+                target = [sum(parts[part][b] for part in TARGET_PARTS)
                           for b in range(len(parts["reference"]))]
                 report["right_leg_lag_percent_of_cycle"][joint] = {
                     "target_ahead_of_reference": percent_of_cycle_behind(parts["reference"], target),

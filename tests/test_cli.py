@@ -255,7 +255,7 @@ def test_diagnose_policy_compares_the_shipped_policy_with_zero_residuals(capsys)
     leg = report["right_leg_deg_by_cycle_twentieth"]
     assert set(leg) == {"hip", "knee", "ankle"}
     for parts in leg.values():
-        assert set(parts) == {"reference", "residual", "feedback", "actual"} and all(len(v) == 20 for v in parts.values())
+        assert set(parts) == {"reference", "lead", "residual", "feedback", "actual"} and all(len(v) == 20 for v in parts.values())
     torque = report["right_leg_torque_Nm_by_cycle_twentieth"]
     assert set(torque) == {"hip", "knee", "ankle"}
     for parts in torque.values():
@@ -344,7 +344,7 @@ def test_percent_of_cycle_behind_reads_a_known_shift_of_a_cyclic_curve():
 
 
 def test_right_leg_parts_add_up_to_the_targets_the_step_sets():
-    """reference + residual + feedback of diagnose_policy's split of the right hip, knee and ankle is the PD
+    """reference + lead + residual + feedback of diagnose_policy's split of the right hip, knee and ankle is the PD
     target GaitEnv.step sets, and ``actual`` the joint's angle before the step."""
     import math
 
@@ -360,23 +360,32 @@ def test_right_leg_parts_add_up_to_the_targets_the_step_sets():
     module = load_script("diagnose_policy")
     spec = load_usd_asset()
     layout = ConditionLayout.from_spec(spec)
-    # The shipped policy trained without the stance-ankle term (stance_ankle_feedback=0): with it the
-    # feedback part is not zero, so the sum checks all three parts.
+    # The shipped policy trained without the stance-ankle term (stance_ankle_feedback=0) and the knees' lead:
+    # with them the feedback and lead parts are not zero, so the sum checks all four parts.
     env, policy = policy_environment(str(cli.SHIPPED_POLICY), spec, ReferenceMotion.from_bvh(spec),
                                      Conditions.healthy(layout, 2, torch.device("cpu")), ConditionSampler(layout),
-                                     device="cpu", env_options={"stance_ankle_feedback": 1.0})
+                                     device="cpu", env_options={"stance_ankle_feedback": 1.0,
+                                                                   "reference_velocity_damping": 0.5,
+                                                                   "reference_velocity_damping_joints": "knees"})
     obs = env.reset()
     with torch.no_grad():
         actions = policy.act_inference(obs)
     parts = module.right_leg_parts(env, actions)
     q = env.sim.torch("joint_q").clone()
+    _, reference_qd = env._reference_pose()
     env.step(actions)
-    assert parts.shape == (2, 3, 4)
+    assert parts.shape == (2, 3, 5)
+    # The lead on the knee only: half the reference's velocity times kd / kp (the PD's lag of a moving target).
+    kp, kd = wp.to_torch(env.controller.dof_kp), wp.to_torch(env.controller.dof_kd)
+    knee = sagittal_coordinates(spec, "R")["knee"]
+    knee_lead = 0.5 * kd[knee - 1] / kp[knee - 1] * reference_qd[:, knee - 1]
+    torch.testing.assert_close(parts[:, 1, 1], SAGITTAL["knee"][1] * torch.rad2deg(knee_lead), atol=1e-4, rtol=1e-4)
+    assert float(parts[:, 1, 1].abs().max()) > 0.1 and float(parts[:, [0, 2], 1].abs().max()) == 0.0
     for j, (joint, column) in enumerate((joint, sagittal_coordinates(spec, "R")[joint]) for joint in SAGITTAL):
         sign = SAGITTAL[joint][1]
         target = sign * torch.rad2deg(wp.to_torch(env.controller.target_q)[:, column - 7])
-        torch.testing.assert_close(parts[:, j, :3].sum(1), target, atol=1e-3, rtol=0)
-        torch.testing.assert_close(parts[:, j, 3], sign * torch.rad2deg(q[:, column]), atol=1e-4, rtol=0)
+        torch.testing.assert_close(parts[:, j, :4].sum(1), target, atol=1e-3, rtol=0)
+        torch.testing.assert_close(parts[:, j, 4], sign * torch.rad2deg(q[:, column]), atol=1e-4, rtol=0)
     # The torques of that step: tau_des as the controller holds it, the muscles' J^T A a + J^T P at its last substep.
     torques = module.right_leg_torques(env)
     assert torques.shape == (2, 3, 2)
@@ -392,7 +401,7 @@ def test_right_leg_parts_add_up_to_the_targets_the_step_sets():
         torch.testing.assert_close(torques[:, j, 0], sign * wp.to_torch(env.controller.desired_torque)[:, column - 7])
         torch.testing.assert_close(torques[:, j, 1], sign * muscles[:, column - 1], atol=3.0, rtol=0.05)
     assert float(torques.abs().max()) > 1.0  # [N m]: a walking step asks something of these joints
-    ankle_feedback = parts[:, 2, 2].abs().max()
+    ankle_feedback = parts[:, 2, 3].abs().max()
     assert float(ankle_feedback) > 0.1 and float(ankle_feedback) <= math.degrees(0.6) + 1e-3
 
 

@@ -104,8 +104,8 @@ def test_reference_velocity_damping_damps_toward_the_reference_velocity(spec, re
         q, qd = env._reference_pose()
         env.sim.reset(None, joint_q=q, joint_qd=qd)
         env.sim.eval_jacobians()
-        reference_q, residual, feedback = env.pd_target_parts(torch.zeros(3, env.num_actions))
-        wp.to_torch(env.controller.target_q).copy_(reference_q[:, 7:] + residual + feedback)
+        reference_q, lead, residual, feedback = env.pd_target_parts(torch.zeros(3, env.num_actions))
+        wp.to_torch(env.controller.target_q).copy_(reference_q[:, 7:] + lead + residual + feedback)
         env.controller.eval_network_input(env.sim)
         torques[share if joints == "all" else joints] = wp.to_torch(env.controller.desired_torque).clone()
         kd = wp.to_torch(env.controller.dof_kd)[6:]

@@ -605,11 +605,12 @@ class GaitEnv(VecEnv):
         """``actions`` [A, actions] clipped to +-``action_clip``, as :meth:`step` applies them."""
         return torch.clamp(actions, -self.config.action_clip, self.config.action_clip)
 
-    def pd_target_parts(self, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def pd_target_parts(self, actions: torch.Tensor
+                        ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """What :meth:`step` adds up into the PD targets for ``actions`` [A, actions] (:meth:`clip_actions`'s) in
-        the agents' current state: the reference pose at their phase [A, 57] (its last 50, the targets' reference
-        part, led by ``reference_velocity_damping``), the policy's residual [A, 50] [rad] and the balance feedback
-        [A, 50] [rad] (0 without)."""
+        the agents' current state: the reference pose at their phase [A, 57], the lead of its last 50 by
+        ``reference_velocity_damping`` [A, 50] [rad] (0 without), the policy's residual [A, 50] [rad] and the
+        balance feedback [A, 50] [rad] (0 without)."""
         cfg = self.config
         reference_q, reference_qd = self._reference_pose()
         residual = cfg.residual_scale * actions[:, :-1]
@@ -619,17 +620,15 @@ class GaitEnv(VecEnv):
             reference_body_q = self._reference_body_q(reference_q) if cfg.stance_ankle_offset == "reference" else None
             feedback = self.balance.offsets(self.sim.torch("body_q"), self.sim.torch("body_qd"), self.body_mass,
                                             self.phase, self.target_speed(), self.balance_gains, reference_body_q)
-        if cfg.reference_velocity_damping:
-            lead = cfg.reference_velocity_damping * self._velocity_lead * reference_qd[:, 6:]
-            reference_q = torch.cat([reference_q[:, :7], reference_q[:, 7:] + lead], dim=1)
-        return reference_q, residual, feedback
+        lead = cfg.reference_velocity_damping * self._velocity_lead * reference_qd[:, 6:]
+        return reference_q, lead, residual, feedback
 
     def step(self, actions: torch.Tensor):
         """One control step for all agents; returns (obs, rewards [A], dones [A], extras)."""
         cfg = self.config
         actions = self.clip_actions(actions)
-        reference_q, residual, feedback = self.pd_target_parts(actions)
-        wp.to_torch(self.controller.target_q).copy_(reference_q[:, 7:] + residual + feedback)
+        reference_q, lead, residual, feedback = self.pd_target_parts(actions)
+        wp.to_torch(self.controller.target_q).copy_(reference_q[:, 7:] + lead + residual + feedback)
         self._set_assistance(reference_q)
         self._head_velocity = self.sim.torch("body_qd")[:, self._head, :3].clone()
         self._advance()
