@@ -24,7 +24,8 @@ of the healthy gait cycle (each stride from one simulated right heel strike to t
 band of Schwartz et al. 2008 for the sagittal hip, knee and ankle angles while upright (and on the reference's
 phase, ``normative_band_fraction_reference_phase``, and from each stride's initial contact, the right foot
 reaching the ground, ``normative_band_fraction_initial_contact``, with the median time from Zeni's heel strike
-to that contact, ``heel_strike_to_initial_contact_s``); torch's CPU thread count, as the falls of marginal
+to that contact, ``heel_strike_to_initial_contact_s``, and the median share of those strides the foot stays on
+the ground, ``stance_share``, about 0.6 in typical walkers); torch's CPU thread count, as the falls of marginal
 agents move with it) and
 ``reports/policy_joint_angles.png``. For the full range and every level it also tells which bodies cannot hold
 the reference cycle still, their contracted muscles' passive torque beyond what all their muscles pull against
@@ -53,8 +54,8 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
 
 from gaitwarp.gait.angles import SAGITTAL, band_fraction, phase_binned_angles, plot_sagittal  # noqa: E402
-from gaitwarp.gait.strides import (Strides, foot_heights, initial_contacts, measure_strides,  # noqa: E402
-                                   stride_cycle_angles)
+from gaitwarp.gait.strides import (Strides, foot_heights, foot_offs, initial_contacts,  # noqa: E402
+                                   measure_strides, stance_shares, stride_cycle_angles)
 from gaitwarp.learn.checkpoint import load_checkpoint  # noqa: E402
 from gaitwarp.learn.ppo import ActorCritic  # noqa: E402
 from gaitwarp.learn.samplers import ConditionSampler  # noqa: E402
@@ -352,10 +353,12 @@ def main(argv=None):
     fractions_ref = _band_fractions(phase_binned_angles(spec, np.concatenate(joint_q)[mask], cycle_phase_ref, "R"))
     # The same from each stride's true initial contact, the right foot's reaching the ground (the instant the
     # normative curves' 0 % is), which Zeni's rule on the talus anticipates (gaitwarp.gait.strides).
-    contact_walks, contact_lag = [], []
+    contact_walks, contact_lag, stance = [], [], []
     for a, walk in centre_walks.items():
-        contacts = initial_contacts(foot_heights(spec, walk)["right"], rate)
+        right_height = foot_heights(spec, walk)["right"]
+        contacts = initial_contacts(right_height, rate)
         contact_walks.append((walk, contacts))
+        stance.append(stance_shares(contacts, foot_offs(right_height, rate)))
         for strike in healthy_strides[a].heel_strike["right"]:
             near = contacts[np.abs(contacts - strike) < 0.3]
             contact_lag += [near[np.argmin(np.abs(near - strike))] - strike] if len(near) else []
@@ -386,6 +389,8 @@ def main(argv=None):
         "normative_band_fraction_initial_contact": fractions_contact,
         "heel_strike_to_initial_contact_s": {"median": float(np.median(contact_lag)) if contact_lag else None,
                                              "strikes": len(contact_lag)},
+        "stance_share": {"median": float(np.median(np.concatenate(stance))) if sum(map(len, stance)) else None,
+                         "strides": int(sum(map(len, stance)))},
         "healthy_joint_angles_deg": report_angles,
         "healthy_joint_angles_initial_contact_deg": {joint: curve.tolist() for joint, curve in curves_contact.items()},
         "mean_activation": activation_h,  # healthy agents, over their steps before the first fall

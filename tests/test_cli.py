@@ -187,6 +187,7 @@ def test_train_then_evaluate_from_the_command_line(tmp_path, capsys):
     # Nor a gait cycle from one right heel strike to the next: no point of the curves, none inside the band.
     assert report["normative_band_fraction"]["mean"] == report["normative_band_fraction_initial_contact"]["mean"] == 0.0
     assert report["heel_strike_to_initial_contact_s"] == {"median": None, "strikes": 0}
+    assert report["stance_share"] == {"median": None, "strides": 0}
     assert set(report["healthy_joint_angles_initial_contact_deg"]) == {"hip", "knee", "ankle"}
     assert 0.0 < report["mean_activation"] < 1.0  # over the healthy agents' upright steps
     trained = report["trained_range"]  # this run's export records per-agent draws at its level

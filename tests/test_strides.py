@@ -9,7 +9,8 @@ import torch
 
 from gaitwarp.gait.angles import (landing_normative_reference, normative_band, normative_reference,
                                  phase_binned_angles, sagittal_angles, sagittal_coordinates)
-from gaitwarp.gait.strides import cycle_phase, foot_heights, initial_contacts, measure_strides, stride_cycle_angles
+from gaitwarp.gait.strides import (cycle_phase, foot_heights, foot_offs, initial_contacts, measure_strides,
+                                   stance_shares, stride_cycle_angles)
 from gaitwarp.sim.gait_env import heel_bodies
 from gaitwarp.sim.reference_motion import ReferenceMotion, body_transforms
 from gaitwarp.sim.rotations import quat_mul, quat_rotate
@@ -138,6 +139,31 @@ def test_initial_contacts_time_each_landing_after_a_swing():
         initial_contacts(height, rate, contact_height=0.02)
     with pytest.raises(ValueError, match=r"\[frames\]"):
         initial_contacts(height[None], rate)
+
+
+def test_foot_offs_and_stance_shares_time_each_lift_into_a_swing():
+    """The walk of the contacts' test: the foot lifts where the sine rises through 2 mm, known in closed form,
+    once per swing (not at the mid-stance rock to 6 mm, under the 1 cm clearance); each cycle from one landing to
+    the next spends 1 - (landing - lift) of its 1 s on the ground (at 300 frames a second: the swing's sine rises
+    from 0 through 2 mm within one frame of 30)."""
+    rate = 300.0
+    t = np.arange(0.3, 4.3, 1.0 / rate)  # starts in stance
+    p = t % 1.0
+    height = np.where(p >= 0.6, 0.06 * np.sin(np.pi * (p - 0.6) / 0.4), -0.003)
+    height[np.abs(p - 0.3) < 0.05] = 0.006
+    lift = 0.6 + 0.4 * math.asin(0.002 / 0.06) / math.pi  # the rise through 2 mm
+    landing = 0.6 + 0.4 * (1.0 - math.asin(0.002 / 0.06) / math.pi)
+    offs = foot_offs(height, rate) + t[0]
+    np.testing.assert_allclose(offs, np.arange(4) + lift, atol=2e-3)
+    shares = stance_shares(initial_contacts(height, rate) + t[0], offs)
+    np.testing.assert_allclose(shares, np.full(3, 1.0 - (landing - lift)), atol=3e-3)
+    # A landing with no lift before the next (a swing missed in the frames) gives no share, two lifts neither.
+    assert len(stance_shares(np.array([0.0, 1.0, 2.0]), np.array([0.6, 1.4, 1.5]))) == 1
+    assert len(foot_offs(np.full(100, 0.05), rate)) == 0  # never stood: no lift to time
+    with pytest.raises(ValueError, match="contact_height < clearance"):
+        foot_offs(height, rate, contact_height=0.02)
+    with pytest.raises(ValueError, match="frame_rate must be > 0"):
+        foot_offs(height, 0.0)
 
 
 def test_landing_normative_reference_lands_each_foot_at_its_heel_strike_inside_the_band(spec, reference):

@@ -106,6 +106,47 @@ def initial_contacts(foot_height: np.ndarray, frame_rate: float, *, contact_heig
     return np.array(contacts)
 
 
+def foot_offs(foot_height: np.ndarray, frame_rate: float, *, contact_height: float = 0.002,
+              clearance: float = 0.01) -> np.ndarray:
+    """Foot-offs [s from the first frame] of one foot, ascending, from the height [m] of its lowest point per
+    frame [F] (:func:`foot_heights`): each last rise through ``contact_height`` before the foot clears
+    ``clearance`` (the swing it starts), interpolated between the two frames around the crossing; [K]. A stance
+    foot that rocks above ``contact_height`` and comes back down without clearing adds none, as in
+    :func:`initial_contacts`, whose thresholds these are; a walk that starts in the air has none before it first
+    stands."""
+    h = np.asarray(foot_height, dtype=np.float64)
+    if h.ndim != 1:
+        raise ValueError(f"foot_height must be [frames], got shape {h.shape}")
+    if frame_rate <= 0.0:
+        raise ValueError(f"frame_rate must be > 0 [Hz], got {frame_rate}")
+    if not 0.0 <= contact_height < clearance:
+        raise ValueError(f"need 0 <= contact_height < clearance [m], got {contact_height} and {clearance}")
+    offs, rise = [], None
+    for i in range(1, h.size):
+        if h[i - 1] <= contact_height < h[i]:
+            rise = (i - 1 + (contact_height - h[i - 1]) / (h[i] - h[i - 1])) / frame_rate
+        elif h[i] <= contact_height:
+            rise = None  # down again before clearing: the stance goes on
+        if rise is not None and h[i] > clearance:
+            offs.append(rise)
+            rise = None
+    return np.array(offs)
+
+
+def stance_shares(contacts: np.ndarray, offs: np.ndarray) -> np.ndarray:
+    """Share of each gait cycle one foot spends on the ground, from its :func:`initial_contacts` and
+    :func:`foot_offs` [s]: for each two successive contacts with exactly one foot-off between them, (off -
+    contact) / (next contact - contact); [K] (about 0.6 in typically developing walkers at free speed, the
+    normative band's toe-off at 62 %)."""
+    contacts, offs = np.asarray(contacts, dtype=np.float64), np.asarray(offs, dtype=np.float64)
+    shares = []
+    for start, end in zip(contacts[:-1], contacts[1:]):
+        between = offs[(offs > start) & (offs < end)]
+        if len(between) == 1:
+            shares.append((between[0] - start) / (end - start))
+    return np.array(shares)
+
+
 def cycle_phase(heel_strike: np.ndarray, frames: int, frame_rate: float) -> np.ndarray:
     """Each frame's place in its gait cycle, [F] in [0, 1): the time since the foot's last heel strike over
     the time to its next (``heel_strike`` [s from the first frame], ascending, as :class:`Strides` has them),
