@@ -35,7 +35,8 @@ target and behind the reference), and the torque the PD asks of each of those jo
 give (``right_leg_torque_Nm_by_cycle_twentieth``, in the same clinical sense: whether the muscles deliver). It
 also counts, per hidden layer of the policy's and the value's MLP, the share of units live on the healthy bodies'
 start observations (``policy_live_units``, :meth:`ActorCritic.live_units`): a layer at 0 leaves actions that do
-not depend on the state (Session 36 of reports/policy_training.md). Prints one JSON object, and writes it to ``--out`` if given.
+not depend on the state (Session 36 of reports/policy_training.md). Prints one JSON object, and writes it to
+``--out`` if given.
 """
 
 from __future__ import annotations

@@ -256,7 +256,8 @@ def test_diagnose_policy_compares_the_shipped_policy_with_zero_residuals(capsys)
     leg = report["right_leg_deg_by_cycle_twentieth"]
     assert set(leg) == {"hip", "knee", "ankle"}
     for parts in leg.values():
-        assert set(parts) == {"reference", "lead", "residual", "feedback", "actual"} and all(len(v) == 20 for v in parts.values())
+        assert set(parts) == {"reference", "lead", "residual", "feedback", "actual"}
+        assert all(len(v) == 20 for v in parts.values())
     torque = report["right_leg_torque_Nm_by_cycle_twentieth"]
     assert set(torque) == {"hip", "knee", "ankle"}
     for parts in torque.values():

@@ -144,8 +144,8 @@ def test_initial_contacts_time_each_landing_after_a_swing():
 def test_foot_offs_and_stance_shares_time_each_lift_into_a_swing():
     """The walk of the contacts' test: the foot lifts where the sine rises through 2 mm, known in closed form,
     once per swing (not at the mid-stance rock to 6 mm, under the 1 cm clearance); each cycle from one landing to
-    the next spends 1 - (landing - lift) of its 1 s on the ground (at 300 frames a second: the swing's sine rises
-    from 0 through 2 mm within one frame of 30)."""
+    the next spends 1 - (landing - lift) of its 1 s on the ground (at 300 frames a second, where the linear
+    interpolation between frames finds the sine's crossing of 2 mm to within 2 ms)."""
     rate = 300.0
     t = np.arange(0.3, 4.3, 1.0 / rate)  # starts in stance
     p = t % 1.0
@@ -157,8 +157,8 @@ def test_foot_offs_and_stance_shares_time_each_lift_into_a_swing():
     np.testing.assert_allclose(offs, np.arange(4) + lift, atol=2e-3)
     shares = stance_shares(initial_contacts(height, rate) + t[0], offs)
     np.testing.assert_allclose(shares, np.full(3, 1.0 - (landing - lift)), atol=3e-3)
-    # A landing with no lift before the next (a swing missed in the frames) gives no share, two lifts neither.
-    assert len(stance_shares(np.array([0.0, 1.0, 2.0]), np.array([0.6, 1.4, 1.5]))) == 1
+    # A cycle with no lift between its landings gives no share, one with two lifts neither: only the first counts.
+    np.testing.assert_allclose(stance_shares(np.array([0.0, 1.0, 2.0, 3.0]), np.array([1.4, 1.5, 2.6])), [0.6])
     assert len(foot_offs(np.full(100, 0.05), rate)) == 0  # never stood: no lift to time
     with pytest.raises(ValueError, match="contact_height < clearance"):
         foot_offs(height, rate, contact_height=0.02)

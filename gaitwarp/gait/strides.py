@@ -82,6 +82,19 @@ def foot_heights(spec: MusculoskeletonSpec, joint_q: np.ndarray) -> dict[str, np
     return {"left": heights["L"], "right": heights["R"]}
 
 
+def _checked_foot_height(foot_height: np.ndarray, frame_rate: float, contact_height: float,
+                         clearance: float) -> np.ndarray:
+    """``foot_height`` [F] as float64, after the checks :func:`initial_contacts` and :func:`foot_offs` share."""
+    h = np.asarray(foot_height, dtype=np.float64)
+    if h.ndim != 1:
+        raise ValueError(f"foot_height must be [frames], got shape {h.shape}")
+    if frame_rate <= 0.0:
+        raise ValueError(f"frame_rate must be > 0 [Hz], got {frame_rate}")
+    if not 0.0 <= contact_height < clearance:
+        raise ValueError(f"need 0 <= contact_height < clearance [m], got {contact_height} and {clearance}")
+    return h
+
+
 def initial_contacts(foot_height: np.ndarray, frame_rate: float, *, contact_height: float = 0.002,
                      clearance: float = 0.01) -> np.ndarray:
     """Initial contacts [s from the first frame] of one foot, ascending, from the height [m] of its lowest
@@ -90,13 +103,7 @@ def initial_contacts(foot_height: np.ndarray, frame_rate: float, *, contact_heig
     between the two frames around the crossing; [K]. None before the first swing: a walk that starts in stance
     has no contact to time there. A swing that scuffs the ground (down to ``contact_height`` after clearing
     ``clearance``) lands there; a NaN frame crosses nothing."""
-    h = np.asarray(foot_height, dtype=np.float64)
-    if h.ndim != 1:
-        raise ValueError(f"foot_height must be [frames], got shape {h.shape}")
-    if frame_rate <= 0.0:
-        raise ValueError(f"frame_rate must be > 0 [Hz], got {frame_rate}")
-    if not 0.0 <= contact_height < clearance:
-        raise ValueError(f"need 0 <= contact_height < clearance [m], got {contact_height} and {clearance}")
+    h = _checked_foot_height(foot_height, frame_rate, contact_height, clearance)
     contacts, swinging = [], False
     for i in range(1, h.size):
         swinging |= h[i - 1] > clearance
@@ -114,13 +121,7 @@ def foot_offs(foot_height: np.ndarray, frame_rate: float, *, contact_height: flo
     foot that rocks above ``contact_height`` and comes back down without clearing adds none, as in
     :func:`initial_contacts`, whose thresholds these are; a walk that starts in the air has none before it first
     stands."""
-    h = np.asarray(foot_height, dtype=np.float64)
-    if h.ndim != 1:
-        raise ValueError(f"foot_height must be [frames], got shape {h.shape}")
-    if frame_rate <= 0.0:
-        raise ValueError(f"frame_rate must be > 0 [Hz], got {frame_rate}")
-    if not 0.0 <= contact_height < clearance:
-        raise ValueError(f"need 0 <= contact_height < clearance [m], got {contact_height} and {clearance}")
+    h = _checked_foot_height(foot_height, frame_rate, contact_height, clearance)
     offs, rise = [], None
     for i in range(1, h.size):
         if h[i - 1] <= contact_height < h[i]:
