@@ -24,6 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .files import save_json
+
 REPO = Path(__file__).resolve().parents[1]
 SHIPPED_TRIAL = REPO / "assets" / "data" / "walk_markers_dynamic.c3d"
 SHIPPED_STATIC = REPO / "assets" / "data" / "walk_markers_static.c3d"
@@ -120,8 +122,7 @@ def cmd_import(args) -> None:
     if gait.marker_rms_mm:
         summary["marker_rms_mm"] = gait.marker_rms_mm
     summary["seconds"] = time.perf_counter() - start
-    with open(os.path.join(args.out, "gait.json"), "w") as f:
-        json.dump(summary, f, indent=2)
+    save_json(os.path.join(args.out, "gait.json"), summary)
     plot_sagittal({f"trial ({gait.start_foot} leg)": curves}, os.path.join(args.out, "joint_angles.png"),
                   title=os.path.basename(args.trial))
     fit = (f", mean marker RMS {np.mean(list(gait.marker_rms_mm.values())):.1f} mm" if gait.marker_rms_mm else "")
@@ -390,8 +391,7 @@ def cmd_demo(args) -> None:
                   "cycle_covered_fraction": simulated["cycle_covered"],
                   "normative_band_fraction": {j: band_fraction(c, j) for j, c in simulated["curves"].items()}},
               "seconds": time.perf_counter() - start}
-    with open(os.path.join(args.out, "demo.json"), "w") as f:
-        json.dump(report, f, indent=2)
+    save_json(os.path.join(args.out, "demo.json"), report)
     print(json.dumps(report, indent=1))
     print(f"wrote {args.out}/{', '.join(plots)}, walks.usda, demo.json in {report['seconds']:.1f} s")
 

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import datetime
-import json
 import os
 import sys
 
@@ -23,6 +22,7 @@ sys.path.insert(0, os.path.join(REPO, "scripts"))
 
 from bench_sim import _time_block  # noqa: E402
 
+from gaitwarp.files import save_json  # noqa: E402
 from gaitwarp.sim.builder import build_model  # noqa: E402
 from gaitwarp.sim.simulator import Simulator, SimulatorConfig  # noqa: E402
 from gaitwarp.sim.usd_asset import load_usd_asset  # noqa: E402
@@ -68,9 +68,7 @@ def main(argv=None):
               flush=True)
     os.makedirs(args.out, exist_ok=True)
     path = os.path.join(args.out, f"physics_options_{'cuda' if device.is_cuda else 'cpu'}_{report['date']}.json")
-    with open(path + ".tmp", "w") as f:
-        json.dump(report, f, indent=2)
-    os.replace(path + ".tmp", path)
+    save_json(path, report)
     print("wrote", path)
 
 

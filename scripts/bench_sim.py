@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import argparse
 import datetime
-import json
 import os
 import platform
 import sys
@@ -39,6 +38,7 @@ import warp as wp
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
 
+from gaitwarp.files import save_json  # noqa: E402
 from gaitwarp.learn.muscle_net import MuscleCoordinationNetwork  # noqa: E402
 from gaitwarp.sim.builder import build_model  # noqa: E402
 from gaitwarp.sim.muscle_control import NETWORK_INPUT_SCALE, MuscleNetworkController, network_input_size  # noqa: E402
@@ -254,10 +254,7 @@ def main(argv=None):
     os.makedirs(args.out, exist_ok=True)
     tag = "cuda" if device.is_cuda else "cpu"
     path = os.path.join(args.out, f"sim_{tag}_{report['date']}.json")
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(report, f, indent=2)
-    os.replace(tmp, path)
+    save_json(path, report)
     print("wrote", path)
 
 

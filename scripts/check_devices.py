@@ -18,6 +18,7 @@ import warp as wp
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
 
+from gaitwarp.files import save_json  # noqa: E402
 from gaitwarp.sim.reference_rollout import compare_rollouts, reference_rollout  # noqa: E402
 from gaitwarp.sim.usd_asset import load_usd_asset  # noqa: E402
 
@@ -45,9 +46,7 @@ def main():
     os.makedirs(args.out, exist_ok=True)
     tag = ("cuda" if device.is_cuda else "cpu") + (f"_perturbed_{args.perturbation:g}" if args.perturbation else "")
     path = os.path.join(args.out, f"check_devices_{tag}_{report['date']}.json")
-    with open(path + ".tmp", "w") as f:
-        json.dump(report, f, indent=2)
-    os.replace(path + ".tmp", path)
+    save_json(path, report)
 
 
 if __name__ == "__main__":

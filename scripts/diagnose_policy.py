@@ -53,6 +53,7 @@ from tqdm import tqdm
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
 
+from gaitwarp.files import save_json  # noqa: E402
 from gaitwarp.gait.angles import SAGITTAL, sagittal_coordinates  # noqa: E402
 from gaitwarp.learn.checkpoint import load_checkpoint  # noqa: E402
 from gaitwarp.learn.samplers import ANATOMY_FIELDS, ConditionSampler  # noqa: E402
@@ -311,13 +312,9 @@ def main(argv=None):
         spec, env.reference, phase, steps, device=args.device).float().mean()) * env.control_dt
     report["training_episodes_falls_per_agent_s"] = training_falls_per_agent_s(
         args.policy, spec, reference, layout, 2 * args.agents, 2 * args.seconds, args.device)
-    text = json.dumps(report, indent=1)
-    print(text)
+    print(json.dumps(report, indent=1))
     if args.out:
-        tmp = args.out + ".tmp"
-        with open(tmp, "w") as f:
-            f.write(text + "\n")
-        os.replace(tmp, args.out)
+        save_json(args.out, report, indent=1)
 
 
 if __name__ == "__main__":

@@ -53,6 +53,7 @@ import warp as wp
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
 
+from gaitwarp.files import save_json  # noqa: E402
 from gaitwarp.gait.angles import SAGITTAL, band_fraction, phase_binned_angles, plot_sagittal  # noqa: E402
 from gaitwarp.gait.strides import (Strides, foot_heights, foot_offs, initial_contacts,  # noqa: E402
                                    measure_strides, stance_shares, stride_cycle_angles)
@@ -404,9 +405,7 @@ def main(argv=None):
     }
     os.makedirs(args.out, exist_ok=True)
     path = os.path.join(args.out, "policy_eval.json")
-    with open(path + ".tmp", "w") as f:
-        json.dump(report, f, indent=2)
-    os.replace(path + ".tmp", path)
+    save_json(path, report)
     label = "simulated (healthy, stride = cadence = 1, from its heel strikes)"
     plot_sagittal({label: curves, "the same from its initial contacts": curves_contact},
                   os.path.join(args.out, "policy_joint_angles.png"), title=os.path.basename(args.policy))

@@ -16,7 +16,6 @@ The limp model collapses over a few tenths of a second: MuJoCo C restarts from t
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import sys
@@ -29,6 +28,7 @@ import warp as wp
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
 
+from gaitwarp.files import save_json  # noqa: E402
 from gaitwarp.sim.mjcf_export import spec_to_mjcf  # noqa: E402
 from gaitwarp.sim.usd_asset import load_usd_asset  # noqa: E402
 
@@ -190,10 +190,7 @@ def main(argv=None):
               f"{r['agent_substeps_per_s']:12.0f} agent-substeps/s  ({1e3 * r['s_per_substep']:.3f} ms/substep, "
               f"max {r['max_contacts_per_world']} contacts/world, finite={r['finite']})", flush=True)
     if args.out:
-        tmp = args.out + ".tmp"
-        with open(tmp, "w") as f:
-            json.dump(report, f, indent=2)
-        os.replace(tmp, args.out)
+        save_json(args.out, report)
         print("wrote", args.out)
 
 

@@ -29,6 +29,7 @@ import warp as wp
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
 
+from gaitwarp.files import save_json  # noqa: E402
 from gaitwarp.learn.checkpoint import load_checkpoint  # noqa: E402
 from gaitwarp.learn.muscle_net import MuscleCoordinationNetwork  # noqa: E402
 from gaitwarp.learn.policy_io import load_muscle_network  # noqa: E402
@@ -96,13 +97,9 @@ def main(argv=None):
         # As the next iteration sees them: the normalizer takes in the rollout after the update.
         trainer.actor_critic.update_normalization(observations)
         report["schedules"][name] = {**after, **live("_normalized")}
-    text = json.dumps(report, indent=1)
-    print(text)
+    print(json.dumps(report, indent=1))
     if args.out:
-        tmp = args.out + ".tmp"
-        with open(tmp, "w") as f:
-            f.write(text + "\n")
-        os.replace(tmp, args.out)
+        save_json(args.out, report, indent=1)
 
 
 if __name__ == "__main__":

@@ -30,6 +30,7 @@ import warp as wp
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
 
+from gaitwarp.files import save_json  # noqa: E402
 from gaitwarp.learn.samplers import ConditionSampler  # noqa: E402
 from gaitwarp.sim.balance import GAIN_NAMES, TUNED_GAINS  # noqa: E402
 from gaitwarp.sim.conditions import ConditionLayout, Conditions  # noqa: E402
@@ -125,10 +126,7 @@ def main(argv=None):
               "best_fitness_s": best[0], "gains": dict(zip(GAIN_NAMES, best_gains.tolist())),
               "held_out_mean_upright_s": held_out, "check_agents": args.check_agents, "history": history,
               "command": "python scripts/tune_balance.py " + " ".join(sys.argv[1:] if argv is None else argv)}
-    tmp = args.out + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(report, f, indent=1)
-    os.replace(tmp, args.out)
+    save_json(args.out, report, indent=1)
     print(json.dumps({k: report[k] for k in ("best_fitness_s", "gains", "held_out_mean_upright_s")}, indent=1))
 
 

@@ -2,8 +2,9 @@
 
 A checkpoint is a plain dict of tensors, numbers, strings and nested dicts/lists/tuples of those
 (``state_dict()`` outputs), written with :func:`torch.save`. :func:`save_checkpoint` writes to a temporary
-file in the destination folder, fsyncs it and renames it over the destination (:func:`os.replace`), so a
-crash or a full disk mid-write leaves the previous checkpoint intact instead of a truncated one.
+file in the destination folder, fsyncs it and renames it over the destination
+(:func:`gaitwarp.files.write_atomically`), so a crash or a full disk mid-write leaves the previous checkpoint
+intact instead of a truncated one.
 """
 
 from __future__ import annotations
@@ -11,10 +12,11 @@ from __future__ import annotations
 import os
 import pathlib
 import re
-import tempfile
 from typing import Any
 
 import torch
+
+from ..files import write_atomically
 
 __all__ = ["CheckpointError", "latest_checkpoint", "load_checkpoint", "save_checkpoint"]
 
@@ -26,10 +28,9 @@ class CheckpointError(RuntimeError):
 def save_checkpoint(path: str | os.PathLike, payload: dict[str, Any]) -> pathlib.Path:
     """Write ``payload`` to ``path`` atomically.
 
-    The payload goes to a hidden temporary file beside ``path`` (same folder, hence same file system),
-    which is flushed and fsynced, then renamed over ``path``; the folder is fsynced too where the OS
-    allows, so the rename itself survives a power loss. On any error the temporary file is removed and
-    the error re-raised; an existing ``path`` is then untouched.
+    With :func:`gaitwarp.files.write_atomically`: a hidden temporary file beside ``path``, fsynced and renamed
+    over it. On any error the temporary file is removed and the error re-raised; an existing ``path`` is then
+    untouched.
 
     Args:
         path: Destination file; missing parent folders are created.
@@ -40,42 +41,7 @@ def save_checkpoint(path: str | os.PathLike, payload: dict[str, Any]) -> pathlib
     """
     if not isinstance(payload, dict):
         raise TypeError(f"checkpoint payload must be a dict, got {type(payload).__name__}")
-    path = pathlib.Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    # A hidden name (leading dot) so that globbing for checkpoints never picks up a half-written file.
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            # mkstemp creates the file 0600; the checkpoint gets the mode a plain open() would give it.
-            umask = os.umask(0)
-            os.umask(umask)
-            os.chmod(tmp_name, 0o666 & ~umask)
-            torch.save(payload, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp_name, path)
-    except BaseException:
-        try:
-            os.unlink(tmp_name)
-        except FileNotFoundError:
-            pass
-        raise
-    _fsync_dir(path.parent)
-    return path
-
-
-def _fsync_dir(folder: pathlib.Path) -> None:
-    """Fsync a folder so a rename inside it is durable (a no-op where folders cannot be opened, e.g. Windows)."""
-    try:
-        dir_fd = os.open(folder, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(dir_fd)
-    except OSError:
-        pass
-    finally:
-        os.close(dir_fd)
+    return write_atomically(path, lambda f: torch.save(payload, f))
 
 
 def load_checkpoint(
