@@ -32,7 +32,8 @@ twentieths of the cycle from the right heel strike on the reference's phase (``r
 clinical degrees: whether a joint lags its target or the target itself is late; ``right_leg_lag_percent_of_cycle``,
 by circular cross-correlation of those bins: how far the target runs ahead of the reference, the angle behind its
 target and behind the reference), and the torque the PD asks of each of those joints against the one its muscles
-give (``right_leg_torque_Nm_by_cycle_twentieth``, in the same clinical sense: whether the muscles deliver). It
+give, with the least and the most they could give there at full activation (``right_leg_torque_Nm_by_cycle_twentieth``,
+in the same clinical sense: whether the muscles deliver, and whether they could). It
 also counts, per hidden layer of the policy's and the value's MLP, the share of units live on the healthy bodies'
 start observations (``policy_live_units``, :meth:`ActorCritic.live_units`): a layer at 0 leaves actions that do
 not depend on the state (Session 36 of reports/policy_training.md). Prints one JSON object, and writes it to
@@ -60,6 +61,7 @@ from gaitwarp.learn.samplers import ANATOMY_FIELDS, ConditionSampler  # noqa: E4
 from gaitwarp.sim.conditions import FIELDS, ConditionLayout, Conditions  # noqa: E402
 from gaitwarp.sim.gait_env import (FOOT_BODIES, HEAD_BODY, env_options_from, ideal_pd_steps_to_first_fall,  # noqa: E402
                                    policy_environment, steps_to_first_fall, trained_conditions)
+from gaitwarp.sim.passive_load import torque_reach  # noqa: E402
 from gaitwarp.sim.reference_motion import ReferenceMotion  # noqa: E402
 from gaitwarp.sim.rotations import torch_heading, torch_to_heading_frame  # noqa: E402
 from gaitwarp.sim.usd_asset import load_usd_asset  # noqa: E402
@@ -126,20 +128,27 @@ def percent_of_cycle_behind(lagging: list[float], leading: list[float], upsample
     return 100.0 * shift / (bins * upsample)
 
 
-LEG_TORQUES = ("desired", "muscles")
-"""tau_des, the torque the PD asks for, and J^T tension, the one the muscles give, at a joint [N m]."""
+LEG_TORQUES = ("desired", "muscles", "muscles_least", "muscles_most")
+"""tau_des, the torque the PD asks for, J^T tension, the one the muscles give, at a joint [N m], and the least and
+the most the muscles could give it (:func:`gaitwarp.sim.passive_load.torque_reach` at the step's muscle lengths
+and velocities: each joint taken alone, so optimistic)."""
 
 
 def right_leg_torques(env) -> torch.Tensor:
     """The right hip's, knee's and ankle's :data:`LEG_TORQUES` at the last substep [N m], signed as their clinical
-    angles (flexion, knee flexion, dorsiflexion positive), [A, 3, 2]."""
+    angles (flexion, knee flexion, dorsiflexion positive), [A, 3, 4]. The reach is read from the muscles' J^T A
+    and J^T P after the step, which its restart of fallen agents re-evaluates: one substep newer than the rest."""
     columns = sagittal_coordinates(env.spec, "R")
     desired, muscles = wp.to_torch(env.controller.desired_torque), env.sim.torch("joint_f")
-    # desired_torque skips the root's 6 DoFs, joint_f has them; coordinate c is rotational DoF c - 7.
+    lowest, highest = torque_reach(env.sim)
+    # desired_torque and the reach skip the root's 6 DoFs, joint_f has them; coordinate c is rotational DoF c - 7.
     rows = []
     for joint, (_, sign, _) in SAGITTAL.items():
         c = columns[joint]
-        rows.append(sign * torch.stack([desired[:, c - 7], muscles[:, c - 1]], 1))
+        # A negative clinical sign swaps which end of the reach is the least.
+        ends = sign * torch.stack([lowest[:, c - 7], highest[:, c - 7]], 1)
+        rows.append(torch.cat([sign * torch.stack([desired[:, c - 7], muscles[:, c - 1]], 1),
+                               ends.amin(1, keepdim=True), ends.amax(1, keepdim=True)], 1))
     return torch.stack(rows, 1)
 
 

@@ -2,6 +2,7 @@
 
 import csv
 import json
+import math
 
 import numpy as np
 import pytest
@@ -261,7 +262,12 @@ def test_diagnose_policy_compares_the_shipped_policy_with_zero_residuals(capsys)
     torque = report["right_leg_torque_Nm_by_cycle_twentieth"]
     assert set(torque) == {"hip", "knee", "ankle"}
     for parts in torque.values():
-        assert set(parts) == {"desired", "muscles"} and all(len(v) == 20 for v in parts.values())
+        assert set(parts) == {"desired", "muscles", "muscles_least", "muscles_most"}
+        assert all(len(v) == 20 for v in parts.values())
+        # NaN in bins of the cycle no upright agent reached in this short run, in both ends alike.
+        assert all(low <= high or math.isnan(low) and math.isnan(high)
+                   for low, high in zip(parts["muscles_least"], parts["muscles_most"]))
+        assert not all(math.isnan(low) for low in parts["muscles_least"])
     assert 0.0 <= report["training_episodes_falls_per_agent_s"] <= 30.0  # at most every agent every step
     residual_scale = load_checkpoint(str(cli.SHIPPED_POLICY))["env_config"]["residual_scale"]
     assert report["mean_abs_residual_rad"] == pytest.approx(residual_scale * report["mean_abs_action"])
@@ -271,7 +277,6 @@ def test_muscle_network_gap_reports_the_network_against_refined_activations(caps
     """muscle_network_gap's figures for the shipped policy: refinement lowers the torque error over all DoFs, every
     figure is finite and a root-mean-square is at least the |mean|, the DoFs the refinement moves most are named
     largest first, the shipped network is not mirror-symmetric; a non-positive step count is named."""
-    import math
 
     module = load_script("muscle_network_gap")
     report = module.main(["--policy", str(cli.SHIPPED_POLICY), "--device", "cpu", "--agents", "2", "--seconds", "0.2",
@@ -331,7 +336,6 @@ def test_bench_sim_times_the_refined_substep(spec):
 def test_percent_of_cycle_behind_reads_a_known_shift_of_a_cyclic_curve():
     """A curve sampled at twentieths of the cycle and shifted by a known fraction: the lag between the bins is
     found to the upsampling's resolution, signed (a lead is negative), and across the cycle's wrap."""
-    import math
 
     module = load_script("diagnose_policy")
 
@@ -348,7 +352,6 @@ def test_percent_of_cycle_behind_reads_a_known_shift_of_a_cyclic_curve():
 def test_right_leg_parts_add_up_to_the_targets_the_step_sets():
     """reference + lead + residual + feedback of diagnose_policy's split of the right hip, knee and ankle is the PD
     target GaitEnv.step sets, and ``actual`` the joint's angle before the step."""
-    import math
 
     import warp as wp
 
@@ -390,7 +393,7 @@ def test_right_leg_parts_add_up_to_the_targets_the_step_sets():
         torch.testing.assert_close(parts[:, j, 4], sign * torch.rad2deg(q[:, column]), atol=1e-4, rtol=0)
     # The torques of that step: tau_des as the controller holds it, the muscles' J^T A a + J^T P at its last substep.
     torques = module.right_leg_torques(env)
-    assert torques.shape == (2, 3, 2)
+    assert torques.shape == (2, 3, 4)
     # J^T A a + J^T P entry by entry (each entry: one muscle's active torque per unit activation about one DoF).
     # The step ends by restarting its fallen agents, which re-evaluates every agent's muscles in the state after
     # the last substep, so J^T A and J^T P are one substep (2 ms) newer than the applied torque: close, not equal.
@@ -402,6 +405,15 @@ def test_right_leg_parts_add_up_to_the_targets_the_step_sets():
         sign = SAGITTAL[joint][1]
         torch.testing.assert_close(torques[:, j, 0], sign * wp.to_torch(env.controller.desired_torque)[:, column - 7])
         torch.testing.assert_close(torques[:, j, 1], sign * muscles[:, column - 1], atol=3.0, rtol=0.05)
+        # The reach of that newer state holds its torque at any activation in [0, 1]: at its own activations,
+        # with every muscle that turns the joint one way fully on and the rest off, and not beyond.
+        least, most = torques[:, j, 2], torques[:, j, 3]
+        assert bool((least <= sign * muscles[:, column - 1] + 1e-3).all())
+        assert bool((sign * muscles[:, column - 1] <= most + 1e-3).all())
+        one_way = torch.zeros_like(muscles).index_add_(1, entry_dof, env.sim.torch("jta").clamp(min=0.0))
+        extreme = sign * (env.sim.torch("jtp") + one_way)[:, column - 1]
+        torch.testing.assert_close(extreme, most if sign > 0 else least)
+        assert bool((least < most).all())  # muscles turn each of these joints both ways
     assert float(torques.abs().max()) > 1.0  # [N m]: a walking step asks something of these joints
     ankle_feedback = parts[:, 2, 3].abs().max()
     assert float(ankle_feedback) > 0.1 and float(ankle_feedback) <= math.degrees(0.6) + 1e-3
