@@ -66,7 +66,6 @@ def main(argv=None):
                                    "agent_substeps_per_s": args.agents / seconds, "pelvis_height_after_0.5s": pelvis}
         print(f"{name:22s} {1e3 * seconds:8.3f} ms  {args.agents / seconds:12.0f} agent-substeps/s  pelvis {pelvis:.3f} m",
               flush=True)
-    os.makedirs(args.out, exist_ok=True)
     path = os.path.join(args.out, f"physics_options_{'cuda' if device.is_cuda else 'cpu'}_{report['date']}.json")
     save_json(path, report)
     print("wrote", path)

@@ -251,7 +251,6 @@ def main(argv=None):
         if os.path.exists(committed):
             report["device_vs_committed_cpu_reference_max_abs_diff"] = compare_rollouts(here, dict(np.load(committed)))
         print("cpu vs device:", report["cpu_vs_device_max_abs_diff"], flush=True)
-    os.makedirs(args.out, exist_ok=True)
     tag = "cuda" if device.is_cuda else "cpu"
     path = os.path.join(args.out, f"sim_{tag}_{report['date']}.json")
     save_json(path, report)

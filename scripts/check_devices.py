@@ -43,7 +43,6 @@ def main():
               "max_abs_diff": compare_rollouts(here, cpu),
               "root_position_diff_by_substep_m": [float(x) for x in per_substep]}
     print(json.dumps(report, indent=1), flush=True)
-    os.makedirs(args.out, exist_ok=True)
     tag = ("cuda" if device.is_cuda else "cpu") + (f"_perturbed_{args.perturbation:g}" if args.perturbation else "")
     path = os.path.join(args.out, f"check_devices_{tag}_{report['date']}.json")
     save_json(path, report)

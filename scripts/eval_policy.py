@@ -363,6 +363,7 @@ def main(argv=None):
         for strike in healthy_strides[a].heel_strike["right"]:
             near = contacts[np.abs(contacts - strike) < 0.3]
             contact_lag += [near[np.argmin(np.abs(near - strike))] - strike] if len(near) else []
+    stance = np.concatenate(stance)  # [strides]: every centre walk's stance shares
     curves_contact = stride_cycle_angles(spec, contact_walks, rate, "R")
     fractions_contact = _band_fractions(curves_contact)
     speed_error = _speed_rel_error(speed_h, target_h, fallen_h)
@@ -390,8 +391,7 @@ def main(argv=None):
         "normative_band_fraction_initial_contact": fractions_contact,
         "heel_strike_to_initial_contact_s": {"median": float(np.median(contact_lag)) if contact_lag else None,
                                              "strikes": len(contact_lag)},
-        "stance_share": {"median": float(np.median(np.concatenate(stance))) if sum(map(len, stance)) else None,
-                         "strides": int(sum(map(len, stance)))},
+        "stance_share": {"median": float(np.median(stance)) if stance.size else None, "strides": int(stance.size)},
         "healthy_joint_angles_deg": report_angles,
         "healthy_joint_angles_initial_contact_deg": {joint: curve.tolist() for joint, curve in curves_contact.items()},
         "mean_activation": activation_h,  # healthy agents, over their steps before the first fall

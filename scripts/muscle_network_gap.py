@@ -15,9 +15,9 @@ learnt to expect). The same figures for the network averaged with its mirror ima
 (``network_mirror_averaged``, ``GaitEnvConfig.muscle_network_mirror_average``, with the DoFs whose mean torque
 it moves most), and
 ``activation_mirror_difference``: the mean |f(x) - P f(M x)| over rows and muscles, 0 for a network that gives
-mirror states mirror activations. Prints one JSON object. With many ``--steps`` the refinement approaches the
-bounded least-squares optimum of the unclipped ask (what it aims at), so its error is an upper bound on the
-best any activations can do against the clipped one.
+mirror states mirror activations. Prints one JSON object, and writes it to ``--out`` if given. With many
+``--steps`` the refinement approaches the bounded least-squares optimum of the unclipped ask (what it aims at), so
+its error is an upper bound on the best any activations can do against the clipped one.
 """
 
 from __future__ import annotations
@@ -33,6 +33,7 @@ import warp as wp
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
 
+from gaitwarp.files import save_json  # noqa: E402
 from gaitwarp.gait.angles import SAGITTAL, sagittal_coordinates  # noqa: E402
 from gaitwarp.learn.muscle_net import NETWORK_INPUT_SCALE  # noqa: E402
 from gaitwarp.learn.muscle_training import muscle_torque_error, reachable_target  # noqa: E402
@@ -90,6 +91,7 @@ def main(argv=None) -> dict:
                         help="ActivationRefinement steps to compare with the network alone")
     parser.add_argument("--env", action="append", default=[], metavar="KEY=VALUE",
                         help="GaitEnvConfig option for the walk instead of the policy's own (repeatable)")
+    parser.add_argument("--out", default=None, help="also write the JSON report here")
     args = parser.parse_args(argv)
     if any(k <= 0 for k in args.steps):
         parser.error(f"--steps must be positive, got {args.steps}")
@@ -125,6 +127,8 @@ def main(argv=None) -> dict:
             "largest_mean_torque_changes_Nm": largest_mean_changes(rows, network, refined, entry_muscle, entry_dof,
                                                                    spec.joint_dof_names)}
     print(json.dumps(report, indent=1))
+    if args.out:
+        save_json(args.out, report, indent=1)
     return report
 
 
