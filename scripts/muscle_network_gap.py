@@ -17,7 +17,9 @@ it moves most), and
 ``activation_mirror_difference``: the mean |f(x) - P f(M x)| over rows and muscles, 0 for a network that gives
 mirror states mirror activations. Prints one JSON object, and writes it to ``--out`` if given. With many
 ``--steps`` the refinement approaches the bounded least-squares optimum of the unclipped ask (what it aims at), so
-its error is an upper bound on the best any activations can do against the clipped one.
+its error is an upper bound on the best any activations can do against the clipped one. ``--leg-weights`` repeats
+each K with those weights on the legs' sagittal DoFs (``GaitEnvConfig.muscle_refinement_leg_weight``; keys
+``refined_K_steps_leg_weight_W``, plain ``refined_K_steps`` for a weight of 1).
 """
 
 from __future__ import annotations
@@ -39,7 +41,8 @@ from gaitwarp.learn.muscle_net import NETWORK_INPUT_SCALE  # noqa: E402
 from gaitwarp.learn.muscle_training import muscle_torque_error, reachable_target  # noqa: E402
 from gaitwarp.learn.samplers import ConditionSampler  # noqa: E402
 from gaitwarp.sim.conditions import ConditionLayout, Conditions  # noqa: E402
-from gaitwarp.sim.gait_env import env_options_from, policy_environment, steps_to_first_fall  # noqa: E402
+from gaitwarp.sim.gait_env import (env_options_from, policy_environment, refinement_dof_weight,  # noqa: E402
+                                   steps_to_first_fall)
 from gaitwarp.sim.muscle_control import ActivationRefinement, network_mirror_map  # noqa: E402
 from gaitwarp.sim.reference_motion import ReferenceMotion  # noqa: E402
 from gaitwarp.sim.usd_asset import load_usd_asset  # noqa: E402
@@ -89,12 +92,17 @@ def main(argv=None) -> dict:
     parser.add_argument("--seconds", type=float, default=5.0)
     parser.add_argument("--steps", type=int, nargs="+", default=[10, 30, 100],
                         help="ActivationRefinement steps to compare with the network alone")
+    parser.add_argument("--leg-weights", type=float, nargs="+", default=None,
+                        help="refinement weights of the legs' sagittal DoFs to compare (GaitEnvConfig."
+                             "muscle_refinement_leg_weight; default: the walk's)")
     parser.add_argument("--env", action="append", default=[], metavar="KEY=VALUE",
                         help="GaitEnvConfig option for the walk instead of the policy's own (repeatable)")
     parser.add_argument("--out", default=None, help="also write the JSON report here")
     args = parser.parse_args(argv)
     if any(k <= 0 for k in args.steps):
         parser.error(f"--steps must be positive, got {args.steps}")
+    if args.leg_weights is not None and not all(w > 0 for w in args.leg_weights):
+        parser.error(f"--leg-weights must be positive, got {args.leg_weights}")
     spec = load_usd_asset()
     layout = ConditionLayout.from_spec(spec)
     torch_device = wp.device_to_torch(wp.get_device(args.device))
@@ -119,10 +127,11 @@ def main(argv=None) -> dict:
                   **torque_gap(rows, averaged, entry_muscle, entry_dof, dofs),
                   "largest_mean_torque_changes_Nm": largest_mean_changes(rows, network, averaged, entry_muscle,
                                                                          entry_dof, spec.joint_dof_names)}}
-    for k in args.steps:
+    for k, w in ((k, w) for w in args.leg_weights or [env.config.muscle_refinement_leg_weight] for k in args.steps):
         refined = network.clone()
-        ActivationRefinement(moment_arms, rows.shape[0], k, rows.device)(rows, refined)
-        report[f"refined_{k}_steps"] = {
+        ActivationRefinement(moment_arms, rows.shape[0], k, rows.device,
+                             dof_weight=refinement_dof_weight(spec, w))(rows, refined)
+        report[f"refined_{k}_steps" + ("" if w == 1.0 else f"_leg_weight_{w:g}")] = {
             **torque_gap(rows, refined, entry_muscle, entry_dof, dofs),
             "largest_mean_torque_changes_Nm": largest_mean_changes(rows, network, refined, entry_muscle, entry_dof,
                                                                    spec.joint_dof_names)}

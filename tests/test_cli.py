@@ -280,10 +280,15 @@ def test_muscle_network_gap_reports_the_network_against_refined_activations(caps
 
     module = load_script("muscle_network_gap")
     report = module.main(["--policy", str(cli.SHIPPED_POLICY), "--device", "cpu", "--agents", "2", "--seconds", "0.2",
-                          "--steps", "5", "50"])
+                          "--steps", "5", "50", "--leg-weights", "1", "3"])
     assert report["rows"] == 2 * 6  # 6 control steps of 2 agents
     network, refined = report["network"], report["refined_50_steps"]
     assert refined["all_dofs_rms_Nm"] < report["refined_5_steps"]["all_dofs_rms_Nm"] < network["all_dofs_rms_Nm"]
+    legs = ("hip_R", "knee_R", "ankle_R", "hip_L", "knee_L", "ankle_L")
+    weighted = report["refined_50_steps_leg_weight_3"]
+    # Weighing the legs trades the other DoFs' error for theirs.
+    assert sum(weighted[n]["rms_Nm"] ** 2 for n in legs) < sum(refined[n]["rms_Nm"] ** 2 for n in legs)
+    assert weighted["all_dofs_rms_Nm"] > refined["all_dofs_rms_Nm"]
     assert report["activation_mirror_difference"] > 0.01
     for figures in (network, refined, report["network_mirror_averaged"]):
         assert 0.0 < figures["mean_activation"] < 1.0
@@ -298,6 +303,9 @@ def test_muscle_network_gap_reports_the_network_against_refined_activations(caps
     with pytest.raises(SystemExit):
         module.main(["--policy", str(cli.SHIPPED_POLICY), "--steps", "0"])
     assert "--steps must be positive, got [0]" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        module.main(["--policy", str(cli.SHIPPED_POLICY), "--leg-weights", "0"])
+    assert "--leg-weights must be positive, got [0.0]" in capsys.readouterr().err
 
 
 def test_muscle_network_gap_largest_mean_changes_by_hand():

@@ -142,6 +142,25 @@ def test_muscle_refinement_option_refines_the_network_in_the_step(spec, referenc
         _env(spec, reference, muscle_refinement_steps=-1)
 
 
+def test_muscle_refinement_leg_weight_weighs_the_legs_sagittal_dofs(spec, reference):
+    """muscle_refinement_leg_weight sets the refinement's weight on the six sagittal hip, knee and ankle DoFs
+    (named by the joint DoF names), 1 on the other 44; a weight that is not > 0 is named."""
+    from gaitwarp.gait.angles import sagittal_coordinates
+
+    env = _env(spec, reference, muscle_refinement_steps=2, muscle_refinement_leg_weight=3.0)
+    weight = env.controller.refinement.dof_weight.numpy()
+    legs = sorted(c - 7 for side in ("R", "L") for c in sagittal_coordinates(spec, side).values())
+    assert np.flatnonzero(weight == 3.0).tolist() == legs and len(legs) == 6
+    assert int((weight == 1.0).sum()) == 44
+    assert {spec.joint_dof_names[d].split(".")[0] for d in legs} == {"FemurR", "FemurL", "TibiaR", "TibiaL",
+                                                                       "TalusR", "TalusL"}
+    np.testing.assert_array_equal(_env(spec, reference, muscle_refinement_steps=2).controller.refinement
+                                  .dof_weight.numpy(), np.ones(50))
+    with pytest.raises(ValueError, match=r"muscle_refinement_leg_weight must be finite and > 0 \(1: all DoFs "
+                                         r"alike\), got 0.0"):
+        _env(spec, reference, muscle_refinement_leg_weight=0.0)
+
+
 def test_normative_reference_option_tracks_the_normative_cycle(spec, reference):
     """``reference_sagittal="normative"``: the env's cycle (its targets, rewards and resets) is the normative
     version of the walk it was given; the reward is maximal on it; an unknown value names the valid ones."""

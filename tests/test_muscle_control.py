@@ -206,10 +206,12 @@ def test_activation_refinement_reaches_the_bounded_least_squares_optimum(spec):
     assert int(inside.sum()) > 0 and float(gradient[inside].abs().max()) <= 20 * tol
 
 
-def test_activation_refinement_follows_dense_fista_step_by_step(spec):
-    """The kernels' iterates against FISTA written densely in float64 with numpy (J^T A rebuilt entry by entry,
-    the step 1 / (largest row sum x largest column sum of |J^T A|)): equal after 1, 5 and 30 steps; more rows
-    than it was made for, or an entry on the root's DoFs, are named."""
+@pytest.mark.parametrize("weighted", [False, True])
+def test_activation_refinement_follows_dense_fista_step_by_step(spec, weighted):
+    """The kernels' iterates against FISTA written densely in float64 with numpy on W J^T A and W t (J^T A rebuilt
+    entry by entry, W the per-DoF weights or the identity, the step 1 / (largest row sum x largest column sum of
+    |W J^T A|)): equal after 1, 5 and 30 steps; more rows than it was made for, an entry on the root's DoFs, or
+    weights of the wrong length or not > 0, are named."""
     import dataclasses
 
     from gaitwarp.sim.muscle_control import ActivationRefinement
@@ -219,14 +221,17 @@ def test_activation_refinement_follows_dense_fista_step_by_step(spec):
     start = net(x).detach()
     entries = lay.entry_muscle.shape[0]
     xd = x.double().numpy()
+    weight = np.random.default_rng(2).uniform(0.3, 4.0, 50) if weighted else None
+    w = np.ones(50) if weight is None else weight
     dense = np.zeros((3, 50, spec.muscle_count))
     for e in range(entries):
         dense[:, lay.entry_dof[e] - 6, lay.entry_muscle[e]] += xd[:, e]
-    target = xd[:, entries:]
+    dense *= w[None, :, None]
+    target = xd[:, entries:] * w
     step = 1.0 / (np.abs(dense).sum(2).max(1) * np.abs(dense).sum(1).max(1))
     for steps in (1, 5, 30):
         a = start.clone()
-        ActivationRefinement(lay, 3, steps, torch.device("cpu"))(x, a)
+        ActivationRefinement(lay, 3, steps, torch.device("cpu"), dof_weight=weight)(x, a)
         ref = start.double().numpy()
         y, t = ref.copy(), 1.0
         for _ in range(steps):
@@ -241,6 +246,10 @@ def test_activation_refinement_follows_dense_fista_step_by_step(spec):
     rooted = dataclasses.replace(lay, entry_dof=np.where(np.arange(entries) == 0, 3, lay.entry_dof).astype(np.int32))
     with pytest.raises(ValueError, match="free root"):
         ActivationRefinement(rooted, 3, 1, torch.device("cpu"))
+    with pytest.raises(ValueError, match=r"dof_weight of shape \(49,\), expected \(50,\)"):
+        ActivationRefinement(lay, 3, 1, torch.device("cpu"), dof_weight=np.ones(49))
+    with pytest.raises(ValueError, match="dof_weight must be finite and > 0, got min 0.0"):
+        ActivationRefinement(lay, 3, 1, torch.device("cpu"), dof_weight=np.r_[0.0, np.ones(49)])
 
 
 def test_controller_refinement_realises_more_of_the_desired_torque(spec):

@@ -98,6 +98,11 @@ class GaitEnvConfig:
     (0: the network's activations, as Generative GaitNet). On the shipped policy's healthy walk the network misses
     the sagittal leg torques the PD asks by 13 to 25 N m RMS, 30 steps by 4 to 11 (``scripts/muscle_network_gap.py``,
     Session 43)."""
+    muscle_refinement_leg_weight: float = 1.0
+    """Weight (> 0) of the six sagittal hip, knee and ankle DoFs in the refinement's torque error, the other DoFs'
+    being 1 (:class:`~gaitwarp.sim.muscle_control.ActivationRefinement`'s ``dof_weight``; 1: all DoFs alike). The
+    unweighted optimum trades the ankle against the talus's other DoFs and the arms: on hRH3K2's healthy walk 30
+    steps leave the right ankle 9.4 N m RMS from the reachable ask, 2.8 with a weight of 3 (Session 54)."""
     muscle_network_mirror_average: bool = False
     """Average the muscle network with its mirror image every substep (before any refinement), so that mirror
     states get mirror activations (:class:`~gaitwarp.sim.muscle_control.MuscleNetworkController`); False: the
@@ -216,6 +221,9 @@ class GaitEnv(VecEnv):
             raise ValueError(f"GaitEnvConfig.reference_velocity_damping_joints: "
                              f"{self.config.reference_velocity_damping_joints!r} is not one of "
                              f"{VELOCITY_DAMPING_JOINTS}")
+        if not (math.isfinite(self.config.muscle_refinement_leg_weight) and self.config.muscle_refinement_leg_weight > 0):
+            raise ValueError(f"GaitEnvConfig.muscle_refinement_leg_weight must be finite and > 0 (1: all DoFs alike), "
+                             f"got {self.config.muscle_refinement_leg_weight}")
         if self.config.muscle_refinement_steps < 0:
             raise ValueError(f"GaitEnvConfig.muscle_refinement_steps must be >= 0 (0: none), got "
                              f"{self.config.muscle_refinement_steps}")
@@ -254,6 +262,8 @@ class GaitEnv(VecEnv):
         self.network = network
         self.controller = MuscleNetworkController(self.sim, network, kp_scale=self.config.pd_stiffness_scale,
                                                   refinement_steps=self.config.muscle_refinement_steps,
+                                                  refinement_dof_weight=refinement_dof_weight(
+                                                      spec, self.config.muscle_refinement_leg_weight),
                                                   mirror_average=self.config.muscle_network_mirror_average)
         kp, kd = wp.to_torch(self.controller.dof_kp)[6:], wp.to_torch(self.controller.dof_kd)[6:]
         led = kp > 0
@@ -767,6 +777,15 @@ def env_options_from(options: list[str]) -> dict:
         except ValueError:
             raise ValueError(f"--env {option!r}: {key} takes a {kind.__name__}") from None
     return values
+
+
+def refinement_dof_weight(spec: MusculoskeletonSpec, leg_weight: float) -> np.ndarray:
+    """Per rotational DoF weight of the refinement's torque error, [D - 6]: ``leg_weight`` on the legs' sagittal
+    hip, knee and ankle (:attr:`GaitEnvConfig.muscle_refinement_leg_weight`), 1 elsewhere."""
+    weight = np.ones(int(spec.joint_dof_count.sum()) - 6)
+    for side in ("R", "L"):
+        weight[[c - 7 for c in sagittal_coordinates(spec, side).values()]] = leg_weight
+    return weight
 
 
 def trained_env_options(env_config: dict) -> dict:

@@ -77,16 +77,34 @@ class ActivationRefinement:
     constant), as FISTA's convergence needs; it costs no power iteration. Warp kernels
     (:mod:`gaitwarp.kernels.activation_refinement`) over the inputs' torch memory, without a copy.
 
+    With per-DoF weights w the error is ||W (J^T A a + J^T P - tau_des)||^2, W = diag(w), and the bound is taken on
+    W J^T A. The optimum of the unweighted error trades DoFs that share muscles: on hRH3K2's healthy walk 300 steps
+    leave the right ankle's sagittal torque 10.4 N m RMS from the reachable ask, while the talus's other two DoFs and
+    the arms keep 10 to 23; a weight of 3 on the legs' sagittal DoFs takes the ankle to 2.8 N m in 30 steps (all DoFs
+    8.6 -> 9.7; reports/policy_training.md, Session 54).
+
     Args:
         layout: The model's J^T non-zeros (muscle and DoF of each entry).
         agents: Rows of the network input.
         steps: Iterations per call.
         device: torch device of the network input.
+        dof_weight: Weight of each rotational DoF's torque error, [D - 6], each > 0; None: all 1.
+
+    Raises:
+        ValueError: ``dof_weight`` of another length, or a weight not finite and > 0.
     """
 
-    def __init__(self, layout: MomentArmLayout, agents: int, steps: int, device: torch.device):
+    def __init__(self, layout: MomentArmLayout, agents: int, steps: int, device: torch.device,
+                 dof_weight: np.ndarray | None = None):
         rotational_dof = entry_rotational_dof(layout)
         self.muscles, self.dofs = int(layout.muscle_dof_start.shape[0]) - 1, int(layout.dof_body.shape[0]) - 6
+        weight = np.ones(self.dofs) if dof_weight is None else np.asarray(dof_weight, np.float64)
+        if weight.shape != (self.dofs,):
+            raise ValueError(f"ActivationRefinement: dof_weight of shape {weight.shape}, expected ({self.dofs},) "
+                             f"(one per rotational DoF)")
+        if not np.all(np.isfinite(weight) & (weight > 0.0)):
+            raise ValueError(f"ActivationRefinement: dof_weight must be finite and > 0, got min {weight.min()}, "
+                             f"max {weight.max()}")
         self.entries = int(rotational_dof.shape[0])
         self.device = wp.device_from_torch(device)
         # The entries come grouped by muscle (columns of J^T A); the residual sums them by DoF (rows).
@@ -97,6 +115,7 @@ class ActivationRefinement:
         self.entry_rotational_dof = wp.array(rotational_dof, dtype=int, device=self.device)
         self.dof_entry = wp.array(dof_entry, dtype=int, device=self.device)
         self.dof_entry_start = wp.array(dof_entry_start.astype(np.int32), dtype=int, device=self.device)
+        self.dof_weight = wp.array(weight.astype(np.float32), dtype=float, device=self.device)
         self.momentum = []
         """FISTA's extrapolation weights (t_k - 1) / t_{k+1}, made once: no host work per call."""
         t = 1.0
@@ -119,12 +138,13 @@ class ActivationRefinement:
             raise ValueError(f"ActivationRefinement: {agents} rows of network input, made for at most "
                              f"{self._step_size.shape[0]}")
         wp.launch(refinement.eval_refinement_step_size, dim=agents, device=self.device,
-                  inputs=[self.muscle_entry_start, self.dof_entry_start, self.dof_entry, x], outputs=[self._step_size])
+                  inputs=[self.muscle_entry_start, self.entry_rotational_dof, self.dof_entry_start, self.dof_entry,
+                          self.dof_weight, x], outputs=[self._step_size])
         wp.copy(self._extrapolated, a)
         for momentum in self.momentum:
             wp.launch(refinement.eval_refinement_residual, dim=(agents, self.dofs), device=self.device,
-                      inputs=[self.entries, self.dof_entry_start, self.dof_entry, self.entry_muscle, x,
-                              self._extrapolated], outputs=[self._residual])
+                      inputs=[self.entries, self.dof_entry_start, self.dof_entry, self.entry_muscle, self.dof_weight,
+                              x, self._extrapolated], outputs=[self._residual])
             wp.launch(refinement.apply_refinement_step, dim=(agents, self.muscles), device=self.device,
                       inputs=[momentum, self.muscle_entry_start, self.entry_rotational_dof, x, self._residual,
                               self._step_size, a, self._extrapolated])
@@ -139,6 +159,7 @@ class MuscleNetworkController:
         kp_scale: Multiplier of the skeleton file's PD stiffness for tau_des.
         refinement_steps: :class:`ActivationRefinement` steps after the network each substep (0: the network's
             activations as they are, as Generative GaitNet).
+        refinement_dof_weight: :class:`ActivationRefinement`'s per-DoF weights, [D - 6]; None: all 1.
         mirror_average: Average the network with its mirror image, (f(x) + P f(M x)) / 2 with M and P of
             :func:`network_mirror_map`, so that a state and its mirror image get mirror activations (before any
             refinement). The body is left/right symmetric but a network fitted to data need not be: on the shipped
@@ -147,7 +168,7 @@ class MuscleNetworkController:
     """
 
     def __init__(self, sim, network: MuscleCoordinationNetwork, *, kp_scale: float = 1.0, refinement_steps: int = 0,
-                 mirror_average: bool = False):
+                 refinement_dof_weight: np.ndarray | None = None, mirror_average: bool = False):
         msm = sim.msm
         self.sim, self.network = sim, network
         self.device = sim.device
@@ -181,7 +202,8 @@ class MuscleNetworkController:
         self._input_torch = wp.to_torch(self.network_input)
         self._excitation = sim.torch("muscle_excitation")
         self._buffers = network.buffers_for(A, torch_device)
-        self.refinement = (ActivationRefinement(sim.msm.moment_arm_layout, A, refinement_steps, torch_device)
+        self.refinement = (ActivationRefinement(sim.msm.moment_arm_layout, A, refinement_steps, torch_device,
+                                                dof_weight=refinement_dof_weight)
                            if refinement_steps > 0 else None)
         self.mirror = None
         """(input source [N + D - 6] int64, input sign [N + D - 6] float32 +-1, muscle source [M] int64) of
