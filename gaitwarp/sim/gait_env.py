@@ -101,8 +101,8 @@ class GaitEnvConfig:
     muscle_refinement_leg_weight: float = 1.0
     """Weight (> 0) of the six sagittal hip, knee and ankle DoFs in the refinement's torque error, the other DoFs'
     being 1 (:class:`~gaitwarp.sim.muscle_control.ActivationRefinement`'s ``dof_weight``; 1: all DoFs alike). The
-    unweighted optimum trades the ankle against the talus's other DoFs and the arms: on hRH3K2's healthy walk 30
-    steps leave the right ankle 9.4 N m RMS from the reachable ask, 2.8 with a weight of 3 (Session 54)."""
+    unweighted optimum trades the legs' sagittal DoFs against the others: on hRH3K2's healthy walk 30
+    steps leave the right ankle 9.2 N m RMS from the reachable ask, 4.6 with a weight of 3 (Session 54)."""
     muscle_network_mirror_average: bool = False
     """Average the muscle network with its mirror image every substep (before any refinement), so that mirror
     states get mirror activations (:class:`~gaitwarp.sim.muscle_control.MuscleNetworkController`); False: the
