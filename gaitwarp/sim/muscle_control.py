@@ -79,8 +79,8 @@ class ActivationRefinement:
 
     With per-DoF weights w the error is ||W (J^T A a + J^T P - tau_des)||^2, W = diag(w), and the bound is taken on
     W J^T A. The optimum of the unweighted error trades DoFs that share muscles: on hRH3K2's healthy walk 300 steps
-    leave the right ankle's sagittal torque 10.4 N m RMS from the reachable ask (30 steps 9.2); a weight of 3 on the legs' sagittal DoFs takes the
-    ankle to 4.6 N m in 30 steps and the error over all DoFs from 10.1 to 10.9
+    leave the right ankle's sagittal torque 10.4 N m RMS from the reachable ask (30 steps 9.2); a weight of 3 on the
+    legs' sagittal DoFs takes the ankle to 4.6 N m in 30 steps and the error over all DoFs from 10.1 to 10.9
     (reports/muscle_network_gap_hRH3K2_leg_weight.json, Session 54).
 
     Args:
