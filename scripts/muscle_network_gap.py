@@ -25,7 +25,9 @@ each K with those weights on the legs' sagittal DoFs (``GaitEnvConfig.muscle_ref
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
+import math
 import os
 import sys
 
@@ -101,8 +103,8 @@ def main(argv=None) -> dict:
     args = parser.parse_args(argv)
     if any(k <= 0 for k in args.steps):
         parser.error(f"--steps must be positive, got {args.steps}")
-    if args.leg_weights is not None and not all(w > 0 for w in args.leg_weights):
-        parser.error(f"--leg-weights must be positive, got {args.leg_weights}")
+    if args.leg_weights is not None and not all(math.isfinite(w) and w > 0 for w in args.leg_weights):
+        parser.error(f"--leg-weights must be finite and positive, got {args.leg_weights}")
     spec = load_usd_asset()
     layout = ConditionLayout.from_spec(spec)
     torch_device = wp.device_to_torch(wp.get_device(args.device))
@@ -127,7 +129,7 @@ def main(argv=None) -> dict:
                   **torque_gap(rows, averaged, entry_muscle, entry_dof, dofs),
                   "largest_mean_torque_changes_Nm": largest_mean_changes(rows, network, averaged, entry_muscle,
                                                                          entry_dof, spec.joint_dof_names)}}
-    for k, w in ((k, w) for w in args.leg_weights or [env.config.muscle_refinement_leg_weight] for k in args.steps):
+    for w, k in itertools.product(args.leg_weights or [env.config.muscle_refinement_leg_weight], args.steps):
         refined = network.clone()
         ActivationRefinement(moment_arms, rows.shape[0], k, rows.device,
                              dof_weight=refinement_dof_weight(spec, w))(rows, refined)

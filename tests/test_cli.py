@@ -305,7 +305,7 @@ def test_muscle_network_gap_reports_the_network_against_refined_activations(caps
     assert "--steps must be positive, got [0]" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         module.main(["--policy", str(cli.SHIPPED_POLICY), "--leg-weights", "0"])
-    assert "--leg-weights must be positive, got [0.0]" in capsys.readouterr().err
+    assert "--leg-weights must be finite and positive, got [0.0]" in capsys.readouterr().err
 
 
 def test_muscle_network_gap_largest_mean_changes_by_hand():

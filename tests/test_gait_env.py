@@ -144,7 +144,8 @@ def test_muscle_refinement_option_refines_the_network_in_the_step(spec, referenc
 
 def test_muscle_refinement_leg_weight_weighs_the_legs_sagittal_dofs(spec, reference):
     """muscle_refinement_leg_weight sets the refinement's weight on the six sagittal hip, knee and ankle DoFs
-    (named by the joint DoF names), 1 on the other 44; a weight that is not > 0 is named."""
+    (named by the joint DoF names), 1 on the other 44; a weight that is not > 0, or one without refinement steps,
+    is named."""
     from gaitwarp.gait.angles import sagittal_coordinates
 
     env = _env(spec, reference, muscle_refinement_steps=2, muscle_refinement_leg_weight=3.0)
@@ -158,7 +159,9 @@ def test_muscle_refinement_leg_weight_weighs_the_legs_sagittal_dofs(spec, refere
                                   .dof_weight.numpy(), np.ones(50))
     with pytest.raises(ValueError, match=r"muscle_refinement_leg_weight must be finite and > 0 \(1: all DoFs "
                                          r"alike\), got 0.0"):
-        _env(spec, reference, muscle_refinement_leg_weight=0.0)
+        _env(spec, reference, muscle_refinement_steps=2, muscle_refinement_leg_weight=0.0)
+    with pytest.raises(ValueError, match=r"muscle_refinement_leg_weight=3.0 needs muscle_refinement_steps > 0"):
+        _env(spec, reference, muscle_refinement_leg_weight=3.0)
 
 
 def test_normative_reference_option_tracks_the_normative_cycle(spec, reference):

@@ -101,8 +101,9 @@ class GaitEnvConfig:
     muscle_refinement_leg_weight: float = 1.0
     """Weight (> 0) of the six sagittal hip, knee and ankle DoFs in the refinement's torque error, the other DoFs'
     being 1 (:class:`~gaitwarp.sim.muscle_control.ActivationRefinement`'s ``dof_weight``; 1: all DoFs alike). The
-    unweighted optimum trades the legs' sagittal DoFs against the others: on hRH3K2's healthy walk 30
-    steps leave the right ankle 9.2 N m RMS from the reachable ask, 4.6 with a weight of 3 (Session 54)."""
+    unweighted error trades the legs' sagittal DoFs against the others: on hRH3K2's healthy walk 30 steps leave the
+    right ankle 9.2 N m RMS from the reachable ask, 4.6 with a weight of 3, the error over all DoFs going from 10.1 to
+    10.9 (reports/muscle_network_gap_hRH3K2_leg_weight.json, Session 54). Needs ``muscle_refinement_steps`` > 0."""
     muscle_network_mirror_average: bool = False
     """Average the muscle network with its mirror image every substep (before any refinement), so that mirror
     states get mirror activations (:class:`~gaitwarp.sim.muscle_control.MuscleNetworkController`); False: the
@@ -224,6 +225,9 @@ class GaitEnv(VecEnv):
         if not (math.isfinite(self.config.muscle_refinement_leg_weight) and self.config.muscle_refinement_leg_weight > 0):
             raise ValueError(f"GaitEnvConfig.muscle_refinement_leg_weight must be finite and > 0 (1: all DoFs alike), "
                              f"got {self.config.muscle_refinement_leg_weight}")
+        if self.config.muscle_refinement_leg_weight != 1.0 and self.config.muscle_refinement_steps == 0:
+            raise ValueError(f"GaitEnvConfig.muscle_refinement_leg_weight={self.config.muscle_refinement_leg_weight} "
+                             f"needs muscle_refinement_steps > 0 (it weighs the refinement's error); got 0")
         if self.config.muscle_refinement_steps < 0:
             raise ValueError(f"GaitEnvConfig.muscle_refinement_steps must be >= 0 (0: none), got "
                              f"{self.config.muscle_refinement_steps}")
@@ -784,6 +788,7 @@ def refinement_dof_weight(spec: MusculoskeletonSpec, leg_weight: float) -> np.nd
     hip, knee and ankle (:attr:`GaitEnvConfig.muscle_refinement_leg_weight`), 1 elsewhere."""
     weight = np.ones(int(spec.joint_dof_count.sum()) - 6)
     for side in ("R", "L"):
+        # joint_q index -> rotational DoF: the root's 7 coordinates (position, quaternion) hold its 6 DoFs.
         weight[[c - 7 for c in sagittal_coordinates(spec, side).values()]] = leg_weight
     return weight
 

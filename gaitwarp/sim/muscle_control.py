@@ -65,20 +65,20 @@ def network_mirror_map(spec: MusculoskeletonSpec, layout: MomentArmLayout) -> tu
 
 
 class ActivationRefinement:
-    """Accelerated projected-gradient steps (FISTA) on ||J^T A a + J^T P - tau_des||^2 over activations a in [0, 1],
-    started at the network's activations: the torque term of the network's regression loss, on the unclipped
-    tau_des (what the simulation asks; the regression clips its stored targets to each DoF's reach), per agent.
+    """Accelerated projected-gradient steps (FISTA) on ||W (J^T A a + J^T P - tau_des)||^2 over activations a in
+    [0, 1], W = diag(w) per-DoF weights (all 1 by default), started at the network's activations: with W = I the
+    torque term of the network's regression loss, on the unclipped tau_des (what the simulation asks; the
+    regression clips its stored targets to each DoF's reach), per agent.
 
     The network fits the loss on average over all DoFs; on the shipped policy's healthy walk its sagittal hip,
     knee and ankle torques miss the reachable part of tau_des by 13 to 25 N m RMS, 30 of these steps bring that to 4
     to 11 and 1,000 to 2 to 10 (``scripts/muscle_network_gap.py``; reports/policy_training.md,
-    Session 43). The step is 1 / L with L = (largest
-    row sum) x (largest column sum) of |J^T A|, an upper bound on ||J^T A||_2^2 (the gradient's Lipschitz
-    constant), as FISTA's convergence needs; it costs no power iteration. Warp kernels
-    (:mod:`gaitwarp.kernels.activation_refinement`) over the inputs' torch memory, without a copy.
+    Session 43). The step is 1 / L with L = (largest row sum) x (largest column sum) of |W J^T A|, an upper bound
+    on ||W J^T A||_2^2 (the gradient's Lipschitz constant), as FISTA's convergence needs; it costs no power
+    iteration. Warp kernels (:mod:`gaitwarp.kernels.activation_refinement`) over the inputs' torch memory, without
+    a copy.
 
-    With per-DoF weights w the error is ||W (J^T A a + J^T P - tau_des)||^2, W = diag(w), and the bound is taken on
-    W J^T A. The optimum of the unweighted error trades DoFs that share muscles: on hRH3K2's healthy walk 300 steps
+    The optimum of the unweighted error trades DoFs that share muscles: on hRH3K2's healthy walk 300 steps
     leave the right ankle's sagittal torque 10.4 N m RMS from the reachable ask (30 steps 9.2); a weight of 3 on the
     legs' sagittal DoFs takes the ankle to 4.6 N m in 30 steps and the error over all DoFs from 10.1 to 10.9
     (reports/muscle_network_gap_hRH3K2_leg_weight.json, Session 54).
@@ -116,6 +116,7 @@ class ActivationRefinement:
         self.dof_entry = wp.array(dof_entry, dtype=int, device=self.device)
         self.dof_entry_start = wp.array(dof_entry_start.astype(np.int32), dtype=int, device=self.device)
         self.dof_weight = wp.array(weight.astype(np.float32), dtype=float, device=self.device)
+        """Weight of each rotational DoF's torque error (no unit), [D - 6]."""
         self.momentum = []
         """FISTA's extrapolation weights (t_k - 1) / t_{k+1}, made once: no host work per call."""
         t = 1.0
