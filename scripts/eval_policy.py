@@ -347,7 +347,7 @@ def main(argv=None):
     report_angles = {joint: curve.tolist() for joint, curve in curves.items()}
     fractions = _band_fractions(curves)
     # The same on the reference's phase from the reference's own heel strike: what Sessions 1-31 reported. While
-    # the body strikes where the reference does (the shipped policy's within 0.02 of a cycle) the two differ by
+    # the body strikes where the reference does (run h's within 0.02 of a cycle) the two differ by
     # each stride's own timing only; a body that strikes early or late on the reference is read shifted here.
     mask = np.concatenate([centre & up for up in upright])
     cycle_phase_ref = (np.concatenate(phases)[mask] - env.reference.heel_strike_phase(spec, "R")) % 1.0

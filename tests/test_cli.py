@@ -373,8 +373,8 @@ def test_right_leg_parts_add_up_to_the_targets_the_step_sets():
     module = load_script("diagnose_policy")
     spec = load_usd_asset()
     layout = ConditionLayout.from_spec(spec)
-    # The shipped policy trained without the stance-ankle term (stance_ankle_feedback=0) and the knees' lead:
-    # with them the feedback and lead parts are not zero, so the sum checks all four parts.
+    # The shipped policy trained without the stance-ankle term (stance_ankle_feedback=0): with it and the knees'
+    # lead the feedback and lead parts are not zero, so the sum checks all four parts.
     env, policy = policy_environment(str(cli.SHIPPED_POLICY), spec, ReferenceMotion.from_bvh(spec),
                                      Conditions.healthy(layout, 2, torch.device("cpu")), ConditionSampler(layout),
                                      device="cpu", env_options={"stance_ankle_feedback": 1.0,

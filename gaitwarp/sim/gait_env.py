@@ -76,7 +76,7 @@ class GaitEnvConfig:
     """Multiplier of the feedback's two stance-ankle gains (the ankle strategy), on top of ``balance_feedback``
     (0: the hips' feedback only). The term reads the centre of mass's raw forward offset from the stance
     ankle, which the reference gait itself has (behind it after heel strike, ahead of it in late stance), so
-    on the shipped policy's healthy walk it moves the ankle target by +33 deg just after heel strike and by -32
+    on run h's healthy walk it moves the ankle target by +33 deg just after heel strike and by -32
     deg at 40-50 % of the cycle (``scripts/diagnose_policy.py``; reports/policy_training.md, Session 26)."""
     reference_velocity_damping: float = 0.0
     """Share in [0, 1] of the reference's joint velocity that the PD damping follows: tau_des = kp (q_target - q)
@@ -86,7 +86,7 @@ class GaitEnvConfig:
     kp of 300 N m/rad (reports/policy_training.md, Session 42)."""
     reference_velocity_damping_joints: str = "all"
     """Which joints ``reference_velocity_damping`` applies to: ``"all"`` rotational DoFs, or the two
-    ``"knees"`` only. The shipped policy's hip and ankle follow the normative band from initial contact while its
+    ``"knees"`` only. Run h's hip and ankle follow the normative band from initial contact while its
     knee flexes and extends about 4 % of the cycle late; leading every joint also brings the feet down
     earlier, which moves the contacts the band is read from (Session 42)."""
     stance_ankle_offset: str = "raw"
@@ -95,7 +95,7 @@ class GaitEnvConfig:
     so the term answers deviations from the cycle and is near 0 on a gait that follows it."""
     muscle_refinement_steps: int = 0
     """Steps of :class:`~gaitwarp.sim.muscle_control.ActivationRefinement` after the muscle network every substep
-    (0: the network's activations, as Generative GaitNet). On the shipped policy's healthy walk the network misses
+    (0: the network's activations, as Generative GaitNet). On run h's healthy walk the network misses
     the sagittal leg torques the PD asks by 13 to 25 N m RMS, 30 steps by 4 to 11 (``scripts/muscle_network_gap.py``,
     Session 43)."""
     muscle_refinement_leg_weight: float = 1.0
@@ -107,7 +107,7 @@ class GaitEnvConfig:
     muscle_network_mirror_average: bool = False
     """Average the muscle network with its mirror image every substep (before any refinement), so that mirror
     states get mirror activations (:class:`~gaitwarp.sim.muscle_control.MuscleNetworkController`); False: the
-    network as it is, as Generative GaitNet. On the shipped policy's healthy walk it takes the network's torque
+    network as it is, as Generative GaitNet. On run h's healthy walk it takes the network's torque
     error over all DoFs from 16.1 to 14.5 N m RMS (``scripts/muscle_network_gap.py``, Session 45). With live muscles
     the regression still fits the network alone, on the rows of the states visited."""
     phase_speed_scale: float = 0.001

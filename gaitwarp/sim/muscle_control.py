@@ -70,7 +70,7 @@ class ActivationRefinement:
     torque term of the network's regression loss, on the unclipped tau_des (what the simulation asks; the
     regression clips its stored targets to each DoF's reach), per agent.
 
-    The network fits the loss on average over all DoFs; on the shipped policy's healthy walk its sagittal hip,
+    The network fits the loss on average over all DoFs; on run h's healthy walk its sagittal hip,
     knee and ankle torques miss the reachable part of tau_des by 13 to 25 N m RMS, 30 of these steps bring that to 4
     to 11 and 1,000 to 2 to 10 (``scripts/muscle_network_gap.py``; reports/policy_training.md,
     Session 43). The step is 1 / L with L = (largest row sum) x (largest column sum) of |W J^T A|, an upper bound
@@ -163,8 +163,8 @@ class MuscleNetworkController:
         refinement_dof_weight: :class:`ActivationRefinement`'s per-DoF weights, [D - 6]; None: all 1.
         mirror_average: Average the network with its mirror image, (f(x) + P f(M x)) / 2 with M and P of
             :func:`network_mirror_map`, so that a state and its mirror image get mirror activations (before any
-            refinement). The body is left/right symmetric but a network fitted to data need not be: on the shipped
-            policy's healthy walk its activations in a state's mirror image, mapped back, differ from those in the
+            refinement). The body is left/right symmetric but a network fitted to data need not be: on run h's
+            healthy walk its activations in a state's mirror image, mapped back, differ from those in the
             state by 0.133 on average against a mean activation of 0.118 (``scripts/muscle_network_gap.py``).
     """
 
