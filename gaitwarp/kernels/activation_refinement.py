@@ -3,10 +3,9 @@
 The loss is 0.5 ||W (J^T A a - t)||^2 with t = (tau_des - J^T P) / s, both read from the network's input row (J^T A
 non-zeros, then t on each rotational DoF), and W a diagonal of per-DoF weights. One step is two launches: the
 weighted residual W^2 (J^T A y - t) per DoF, then per muscle the gradient (J^T A)^T r, the projected step and the
-extrapolation. Each thread sums its own row or column
-of the sparse J^T A, so no atomics and no [agents, non-zeros] temporaries (with those, torch index_add_ ops took
-the network stage from 0.19 to 5.36 ms at 4,096 agents and 30 steps on an H100,
-bench/sim_cuda_2026-12-24_h100_refinement.json).
+extrapolation. Each thread sums its own row or column of the sparse J^T A, so no atomics and no [agents, non-zeros]
+temporaries (with those, torch index_add_ ops took the network stage from 0.19 to 5.36 ms at 4,096 agents and 30
+steps on an H100, bench/sim_cuda_2026-12-24_h100_refinement.json).
 """
 
 import warp as wp
