@@ -161,6 +161,10 @@ class GaitEnvConfig:
     """r_pose = exp(-w sum((sagittal hip, knee and ankle coordinate - reference [rad])^2)), both legs (0: the
     term is 1, Generative GaitNet has none). What asks the policy for the reference's joint angles: the other
     terms read the feet, the head, the speed and the muscles only."""
+    pose_knee_weight: float = 1.0
+    """The knees' share of r_pose: their squared errors count this many times the hips' and ankles' (1: all
+    alike). The healthy knee's swing lags the band by 3 to 4 % of the cycle at weight 1 (reports/
+    policy_training.md, Sessions 46 and 55), while its six-coordinate sum hardly moves the product of the terms."""
     alive_reward: float = 0.0
     """Reward per control step that ends upright, added to the product of the terms (0: Generative GaitNet's
     product alone). The product is near 0 once the feet leave the reference's places, and so is then the
@@ -228,6 +232,9 @@ class GaitEnv(VecEnv):
         if self.config.muscle_refinement_leg_weight != 1.0 and self.config.muscle_refinement_steps == 0:
             raise ValueError(f"GaitEnvConfig.muscle_refinement_leg_weight={self.config.muscle_refinement_leg_weight} "
                              f"needs muscle_refinement_steps > 0 (it weighs the refinement's error); got 0")
+        if not (math.isfinite(self.config.pose_knee_weight) and self.config.pose_knee_weight >= 0):
+            raise ValueError(f"GaitEnvConfig.pose_knee_weight must be finite and >= 0 (1: the knees count as the "
+                             f"hips and ankles), got {self.config.pose_knee_weight}")
         if self.config.muscle_refinement_steps < 0:
             raise ValueError(f"GaitEnvConfig.muscle_refinement_steps must be >= 0 (0: none), got "
                              f"{self.config.muscle_refinement_steps}")
@@ -282,8 +289,11 @@ class GaitEnv(VecEnv):
         self.control_dt = self.config.substeps * self.sim.config.dt
         self._head = spec.body_index(HEAD_BODY)
         self._feet = torch.tensor([spec.body_index(n) for n in FOOT_BODIES], device=self.device)
-        self._sagittal = torch.tensor([c for side in ("R", "L") for c in sagittal_coordinates(spec, side).values()],
-                                      device=self.device)
+        legs = [sagittal_coordinates(spec, side) for side in ("R", "L")]
+        self._sagittal = torch.tensor([c for leg in legs for c in leg.values()], device=self.device)
+        self._pose_coordinate_weight = torch.tensor(
+            [self.config.pose_knee_weight if joint == "knee" else 1.0 for leg in legs for joint in leg],
+            device=self.device)
         # Constant vectors made once: a torch.tensor(list) per step would be a host-to-device copy per step.
         self._up = torch.tensor([0.0, 1.0, 0.0], device=self.device).expand(num_envs, 3)
         self._horizontal = torch.tensor([1.0, 0.0, 1.0], device=self.device)
@@ -533,7 +543,7 @@ class GaitEnv(VecEnv):
         activation = self.sim.torch("activation")
         r_metabolic = torch.exp(-cfg.metabolic_weight * activation.abs().mean(1).pow(2))
         pose_error = self.sim.torch("joint_q")[:, self._sagittal] - reference_q[:, self._sagittal]
-        r_pose = torch.exp(-cfg.pose_weight * pose_error.pow(2).sum(1))
+        r_pose = torch.exp(-cfg.pose_weight * (self._pose_coordinate_weight * pose_error.pow(2)).sum(1))
         return {"head": r_head, "velocity": r_velocity, "step": r_step, "metabolic": r_metabolic, "pose": r_pose}
 
     def _feet_relative(self, body_q):
