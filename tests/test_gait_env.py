@@ -84,15 +84,14 @@ def test_reward_is_maximal_on_the_reference_motion(spec, reference):
     torch.testing.assert_close(lower["pose"], torch.full((3,), math.exp(-2.0 * 0.13)), atol=1e-5, rtol=0)
 
 
-def test_pose_knee_weight_counts_the_knees_errors_that_many_times(spec, reference):
-    """r_pose = exp(-w (e_hip^2 + k e_knee^2 + e_ankle^2), summed over both legs): the right knee off by 0.2 rad
-    costs k times what the right hip off by 0.2 rad does, the left knee as the right; k = 0 drops the knees;
-    a negative k is named."""
-    env = _env(spec, reference, pose_weight=2.0, pose_knee_weight=4.0)
+def test_pose_joint_weights_count_the_knees_and_ankles_errors_that_many_times(spec, reference):
+    """r_pose = exp(-w (e_hip^2 + k e_knee^2 + a e_ankle^2), summed over both legs): the right knee off by 0.2 rad
+    costs k times what the right hip off by 0.2 rad does, the ankle a times, the left leg as the right; k = 0
+    drops the knees; a negative or infinite weight is named."""
+    env = _env(spec, reference, pose_weight=2.0, pose_knee_weight=4.0, pose_ankle_weight=2.5)
     env.reset()
     q, qd = env._reference_pose()
-    knee_r, hip_r = sagittal_coordinates(spec, "R")["knee"], sagittal_coordinates(spec, "R")["hip"]
-    knee_l = sagittal_coordinates(spec, "L")["knee"]
+    right, left = sagittal_coordinates(spec, "R"), sagittal_coordinates(spec, "L")
 
     def pose_term(env, coordinate):
         bent = q.clone()
@@ -100,16 +99,17 @@ def test_pose_knee_weight_counts_the_knees_errors_that_many_times(spec, referenc
         env.sim.reset(None, joint_q=bent, joint_qd=qd)
         return env.reward_terms()["pose"]
 
-    torch.testing.assert_close(pose_term(env, hip_r), torch.full((3,), math.exp(-2.0 * 0.04)), atol=1e-5, rtol=0)
-    torch.testing.assert_close(pose_term(env, knee_r), torch.full((3,), math.exp(-2.0 * 4.0 * 0.04)), atol=1e-5,
-                               rtol=0)
-    torch.testing.assert_close(pose_term(env, knee_l), torch.full((3,), math.exp(-2.0 * 4.0 * 0.04)), atol=1e-5,
-                               rtol=0)
+    for coordinate, weight in [(right["hip"], 1.0), (right["knee"], 4.0), (left["knee"], 4.0),
+                               (right["ankle"], 2.5), (left["ankle"], 2.5)]:
+        torch.testing.assert_close(pose_term(env, coordinate), torch.full((3,), math.exp(-2.0 * weight * 0.04)),
+                                   atol=1e-5, rtol=0)
     blind = _env(spec, reference, pose_weight=2.0, pose_knee_weight=0.0)
     blind.reset()
-    torch.testing.assert_close(pose_term(blind, knee_r), torch.ones(3), atol=1e-6, rtol=0)
+    torch.testing.assert_close(pose_term(blind, right["knee"]), torch.ones(3), atol=1e-6, rtol=0)
     with pytest.raises(ValueError, match=r"pose_knee_weight must be finite and >= 0 .*got -1.0"):
         _env(spec, reference, pose_knee_weight=-1.0)
+    with pytest.raises(ValueError, match=r"pose_ankle_weight must be finite and >= 0 .*got inf"):
+        _env(spec, reference, pose_ankle_weight=math.inf)
 
 
 def test_stance_ankle_feedback_scales_the_ankle_gains_only(spec, reference):

@@ -162,9 +162,11 @@ class GaitEnvConfig:
     term is 1, Generative GaitNet has none). What asks the policy for the reference's joint angles: the other
     terms read the feet, the head, the speed and the muscles only."""
     pose_knee_weight: float = 1.0
-    """The knees' share of r_pose: their squared errors count this many times the hips' and ankles' (1: all
-    alike). The healthy knee's swing lags the band by 3 to 4 % of the cycle at weight 1 (reports/
-    policy_training.md, Sessions 46 and 55), while its six-coordinate sum hardly moves the product of the terms."""
+    """The knees' share of r_pose: their squared errors count this many times the hips' (1: alike). At 1 the
+    healthy knee's swing lagged the band by 3 to 4 % of the cycle, the six-coordinate sum hardly moving the
+    product of the terms; at 4 it lies in the band for 94 % of the cycle (reports/policy_training.md, Session 55)."""
+    pose_ankle_weight: float = 1.0
+    """The ankles' share of r_pose, as :attr:`pose_knee_weight` the knees'."""
     alive_reward: float = 0.0
     """Reward per control step that ends upright, added to the product of the terms (0: Generative GaitNet's
     product alone). The product is near 0 once the feet leave the reference's places, and so is then the
@@ -232,9 +234,11 @@ class GaitEnv(VecEnv):
         if self.config.muscle_refinement_leg_weight != 1.0 and self.config.muscle_refinement_steps == 0:
             raise ValueError(f"GaitEnvConfig.muscle_refinement_leg_weight={self.config.muscle_refinement_leg_weight} "
                              f"needs muscle_refinement_steps > 0 (it weighs the refinement's error); got 0")
-        if not (math.isfinite(self.config.pose_knee_weight) and self.config.pose_knee_weight >= 0):
-            raise ValueError(f"GaitEnvConfig.pose_knee_weight must be finite and >= 0 (1: the knees count as the "
-                             f"hips and ankles), got {self.config.pose_knee_weight}")
+        for joint in ("knee", "ankle"):
+            weight = getattr(self.config, f"pose_{joint}_weight")
+            if not (math.isfinite(weight) and weight >= 0):
+                raise ValueError(f"GaitEnvConfig.pose_{joint}_weight must be finite and >= 0 (1: the {joint}s count "
+                                 f"as the hips), got {weight}")
         if self.config.muscle_refinement_steps < 0:
             raise ValueError(f"GaitEnvConfig.muscle_refinement_steps must be >= 0 (0: none), got "
                              f"{self.config.muscle_refinement_steps}")
@@ -291,9 +295,9 @@ class GaitEnv(VecEnv):
         self._feet = torch.tensor([spec.body_index(n) for n in FOOT_BODIES], device=self.device)
         legs = [sagittal_coordinates(spec, side) for side in ("R", "L")]
         self._sagittal = torch.tensor([c for leg in legs for c in leg.values()], device=self.device)
-        self._pose_coordinate_weight = torch.tensor(
-            [self.config.pose_knee_weight if joint == "knee" else 1.0 for leg in legs for joint in leg],
-            device=self.device)
+        pose_joint_weight = {"hip": 1.0, "knee": self.config.pose_knee_weight, "ankle": self.config.pose_ankle_weight}
+        self._pose_coordinate_weight = torch.tensor([pose_joint_weight[joint] for leg in legs for joint in leg],
+                                                    device=self.device)
         # Constant vectors made once: a torch.tensor(list) per step would be a host-to-device copy per step.
         self._up = torch.tensor([0.0, 1.0, 0.0], device=self.device).expand(num_envs, 3)
         self._horizontal = torch.tensor([1.0, 0.0, 1.0], device=self.device)
