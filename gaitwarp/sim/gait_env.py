@@ -158,8 +158,9 @@ class GaitEnvConfig:
     metabolic_weight: float = 8.0
     """r_metabolic = exp(-w mean(|activation|)^2) (Generative GaitNet)."""
     pose_weight: float = 0.0
-    """r_pose = exp(-w sum((sagittal hip, knee and ankle coordinate - reference [rad])^2)), both legs (0: the
-    term is 1, Generative GaitNet has none). What asks the policy for the reference's joint angles: the other
+    """r_pose = exp(-w sum(k (sagittal hip, knee and ankle coordinate - reference [rad])^2)), both legs, k the
+    joint's share (1 at the hips, :attr:`pose_knee_weight`, :attr:`pose_ankle_weight`) (0: the term is 1,
+    Generative GaitNet has none). What asks the policy for the reference's joint angles: the other
     terms read the feet, the head, the speed and the muscles only."""
     pose_knee_weight: float = 1.0
     """The knees' share of r_pose: their squared errors count this many times the hips' (1: alike). At 1 the
@@ -234,8 +235,7 @@ class GaitEnv(VecEnv):
         if self.config.muscle_refinement_leg_weight != 1.0 and self.config.muscle_refinement_steps == 0:
             raise ValueError(f"GaitEnvConfig.muscle_refinement_leg_weight={self.config.muscle_refinement_leg_weight} "
                              f"needs muscle_refinement_steps > 0 (it weighs the refinement's error); got 0")
-        for joint in ("knee", "ankle"):
-            weight = getattr(self.config, f"pose_{joint}_weight")
+        for joint, weight in (("knee", self.config.pose_knee_weight), ("ankle", self.config.pose_ankle_weight)):
             if not (math.isfinite(weight) and weight >= 0):
                 raise ValueError(f"GaitEnvConfig.pose_{joint}_weight must be finite and >= 0 (1: the {joint}s count "
                                  f"as the hips), got {weight}")
