@@ -98,6 +98,27 @@ def test_cycle_phase_from_the_strikes_is_the_reference_phase_from_its_heel_strik
     np.testing.assert_array_less(np.minimum(gap, 1.0 - gap), 0.01)
 
 
+def test_cycle_phase_leaves_out_a_stride_that_is_not_one_cycle():
+    """Strides of 1.03 s with a walk's start in mid-cycle (a contact 0.03 s in, 0.42 s before the first whole
+    cycle's) and a scuff counted as a contact inside one stride: those frames are in no cycle, every other frame
+    has the phase it has without the extra contacts."""
+    strikes = np.array([0.45, 1.48, 2.51, 3.54, 4.57])
+    frames = int(5.0 * RATE)
+    t = np.arange(frames) / RATE
+    clean = cycle_phase(strikes, frames, RATE)
+    started = cycle_phase(np.concatenate([[0.03], strikes]), frames, RATE)
+    np.testing.assert_array_equal(started, clean)  # the frames before 0.45 s have no phase either way
+    scuffed = cycle_phase(np.sort(np.concatenate([strikes, [2.0]])), frames, RATE)
+    in_split = (t >= 1.48) & (t < 2.51)
+    assert np.all(np.isnan(scuffed[in_split])) and np.isfinite(clean[in_split]).all()
+    np.testing.assert_array_equal(scuffed[~in_split], clean[~in_split])
+    # A stride 25 % longer than the others is still one cycle (a slower step), 30 % is not.
+    for longer, kept in ((0.25, True), (0.3, False)):
+        uneven = np.array([0.0, 1.0, 2.0, 3.0 + longer, 4.0 + longer])
+        phase = cycle_phase(uneven, int(6.0 * RATE), RATE)
+        assert np.isfinite(phase[int(2.5 * RATE)]) == kept and np.isfinite(phase[int(0.5 * RATE)])
+
+
 def test_stride_cycle_angles_are_the_cycle_binned_at_its_known_phase(spec, reference):
     """The reference walked for 4 s: its curves from the strikes measured on it against the same frames binned
     at their phase known by construction (from the cycle's right heel strike). At 120 Hz, so that a cycle's

@@ -149,15 +149,27 @@ def stance_shares(contacts: np.ndarray, offs: np.ndarray) -> np.ndarray:
     return np.array(shares)
 
 
+STRIDE_DURATION_TOLERANCE = 0.25
+"""A stride whose duration is off its walk's median stride duration by more than this share is not one gait
+cycle: :func:`cycle_phase` leaves it out. A body started mid-cycle with its foot in the air lands a frame in, and
+that contact's "stride" to the next lasts 0.43 to 0.49 s of a 1.03 s cycle (two of four healthy bodies walked by
+run hRH3WKA in a probe; reports/policy_training.md, Session 56)."""
+
+
 def cycle_phase(heel_strike: np.ndarray, frames: int, frame_rate: float) -> np.ndarray:
     """Each frame's place in its gait cycle, [F] in [0, 1): the time since the foot's last heel strike over
     the time to its next (``heel_strike`` [s from the first frame], ascending, as :class:`Strides` has them),
     each cycle normalised on its own as clinical gait curves are; NaN before the first strike and from the
-    last on, where no cycle closes."""
+    last on, where no cycle closes, and over a stride off the walk's median stride duration by more than
+    :data:`STRIDE_DURATION_TOLERANCE` (a walk's start in mid-cycle, a scuff counted as a contact)."""
     strikes = np.asarray(heel_strike, dtype=np.float64)
     times = np.arange(frames) / frame_rate
     cycle = np.searchsorted(strikes, times, side="right") - 1  # the last strike at or before each frame
+    duration = np.diff(strikes)  # [strikes - 1]
+    typical = np.median(duration) if duration.size else 0.0
+    whole = np.abs(duration - typical) <= STRIDE_DURATION_TOLERANCE * typical
     inside = (cycle >= 0) & (cycle < len(strikes) - 1)
+    inside[inside] = whole[cycle[inside]]
     phase = np.full(frames, np.nan)
     start, end = strikes[cycle[inside]], strikes[cycle[inside] + 1]
     phase[inside] = (times[inside] - start) / (end - start)
@@ -169,7 +181,8 @@ def stride_cycle_angles(spec: MusculoskeletonSpec, walks: list[tuple[np.ndarray,
     """Sagittal angles [deg] of one leg ("L" or "R") over the gait cycle, [51] each, from ``walks``: pairs of
     joint coordinates per frame [F, 57] at ``frame_rate`` [Hz] and that leg's heel strikes in them [s from the
     first frame] (:attr:`Strides.heel_strike`). Every stride from one strike to the next is normalised on its
-    own (:func:`cycle_phase`), as the normative band's are, pooled over the walks
+    own (:func:`cycle_phase`, which leaves out strides that are not one cycle), as the normative band's are,
+    pooled over the walks
     (:func:`gaitwarp.gait.angles.phase_binned_angles`); NaN at points no stride reaches."""
     if not walks:
         raise ValueError("stride_cycle_angles needs at least one walk")
