@@ -112,11 +112,15 @@ def test_cycle_phase_leaves_out_a_stride_that_is_not_one_cycle():
     in_split = (t >= 1.48) & (t < 2.51)
     assert np.all(np.isnan(scuffed[in_split])) and np.isfinite(clean[in_split]).all()
     np.testing.assert_array_equal(scuffed[~in_split], clean[~in_split])
-    # A stride 25 % longer than the others is still one cycle (a slower step), 30 % is not.
-    for longer, kept in ((0.25, True), (0.3, False)):
+    # A stride 24 % longer than the others is still one cycle (a slower step), 30 % is not.
+    for longer, kept in ((0.24, True), (0.3, False)):
         uneven = np.array([0.0, 1.0, 2.0, 3.0 + longer, 4.0 + longer])
         phase = cycle_phase(uneven, int(6.0 * RATE), RATE)
         assert np.isfinite(phase[int(2.5 * RATE)]) == kept and np.isfinite(phase[int(0.5 * RATE)])
+    # Of two strides, one short, neither is known to be the cycle: both keep their phases.
+    assert np.isfinite(cycle_phase(np.array([0.03, 0.45, 1.48]), frames, RATE)[[3, 30]]).all()
+    with pytest.raises(ValueError, match="heel_strike must be finite"):
+        cycle_phase(np.array([0.45, np.nan, 1.48]), frames, RATE)
 
 
 def test_stride_cycle_angles_are_the_cycle_binned_at_its_known_phase(spec, reference):

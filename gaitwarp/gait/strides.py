@@ -160,14 +160,18 @@ def cycle_phase(heel_strike: np.ndarray, frames: int, frame_rate: float) -> np.n
     """Each frame's place in its gait cycle, [F] in [0, 1): the time since the foot's last heel strike over
     the time to its next (``heel_strike`` [s from the first frame], ascending, as :class:`Strides` has them),
     each cycle normalised on its own as clinical gait curves are; NaN before the first strike and from the
-    last on, where no cycle closes, and over a stride off the walk's median stride duration by more than
-    :data:`STRIDE_DURATION_TOLERANCE` (a walk's start in mid-cycle, a scuff counted as a contact)."""
+    last on, where no cycle closes, and, in a walk of three strides or more, over a stride off the walk's median
+    stride duration by more than :data:`STRIDE_DURATION_TOLERANCE` (a walk's start in mid-cycle, a scuff counted
+    as a contact). Raises ``ValueError`` for a strike that is not finite."""
     strikes = np.asarray(heel_strike, dtype=np.float64)
     times = np.arange(frames) / frame_rate
     cycle = np.searchsorted(strikes, times, side="right") - 1  # the last strike at or before each frame
+    if not np.all(np.isfinite(strikes)):
+        raise ValueError(f"heel_strike must be finite [s], got {strikes[~np.isfinite(strikes)][:3]}")
     duration = np.diff(strikes)  # [strikes - 1]
-    typical = np.median(duration) if duration.size else 0.0
-    whole = np.abs(duration - typical) <= STRIDE_DURATION_TOLERANCE * typical
+    # Of two strides neither tells which is the cycle: both stay.
+    whole = (np.abs(duration - np.median(duration)) <= STRIDE_DURATION_TOLERANCE * np.median(duration)
+             if duration.size >= 3 else np.ones(duration.size, bool))
     inside = (cycle >= 0) & (cycle < len(strikes) - 1)
     inside[inside] = whole[cycle[inside]]
     phase = np.full(frames, np.nan)
