@@ -164,14 +164,15 @@ def cycle_phase(heel_strike: np.ndarray, frames: int, frame_rate: float) -> np.n
     stride duration by more than :data:`STRIDE_DURATION_TOLERANCE` (a walk's start in mid-cycle, a scuff counted
     as a contact). Raises ``ValueError`` for a strike that is not finite."""
     strikes = np.asarray(heel_strike, dtype=np.float64)
-    times = np.arange(frames) / frame_rate
-    cycle = np.searchsorted(strikes, times, side="right") - 1  # the last strike at or before each frame
     if not np.all(np.isfinite(strikes)):
         raise ValueError(f"heel_strike must be finite [s], got {strikes[~np.isfinite(strikes)][:3]}")
+    times = np.arange(frames) / frame_rate
+    cycle = np.searchsorted(strikes, times, side="right") - 1  # the last strike at or before each frame
     duration = np.diff(strikes)  # [strikes - 1]
-    # Of two strides neither tells which is the cycle: both stay.
-    whole = (np.abs(duration - np.median(duration)) <= STRIDE_DURATION_TOLERANCE * np.median(duration)
-             if duration.size >= 3 else np.ones(duration.size, bool))
+    whole = np.ones(duration.size, bool)  # of two strides neither tells which is the cycle: both stay
+    if duration.size >= 3:
+        typical = np.median(duration)
+        whole = np.abs(duration - typical) <= STRIDE_DURATION_TOLERANCE * typical
     inside = (cycle >= 0) & (cycle < len(strikes) - 1)
     inside[inside] = whole[cycle[inside]]
     phase = np.full(frames, np.nan)
