@@ -519,16 +519,16 @@ def test_a_run_from_a_policy_file_keeps_its_observation_and_options_unless_told_
     assert fresh["env_config"]["pose_weight"] == 3  # the file's other options
 
 
-def test_a_run_continues_the_candidate_hRH3WKA_from_its_weights(tmp_path):
-    """assets/policy/hRH3WKA.pt is what a later session continues run hRH3WKA from (its checkpoint does not outlast
+def test_a_run_continues_the_candidate_hRH3WKA2_from_its_weights(tmp_path):
+    """assets/policy/hRH3WKA2.pt is what a later session continues run hRH3WKA2 from (its checkpoint does not outlast
     a session): a run from it observes the heading, refines the muscles with the legs' sagittal DoFs weighted 3,
     counts the knees 4 times and the ankles 3 times in the pose term and leads the knees' PD targets by half the
-    reference's velocity as hRH3WKA did, at its iteration count and anatomy level."""
+    reference's velocity as hRH3WKA2 did, at its iteration count and anatomy level."""
     from gaitwarp.learn.checkpoint import load_checkpoint
 
-    seed_path = cli.SHIPPED_POLICY.parent / "hRH3WKA.pt"
+    seed_path = cli.SHIPPED_POLICY.parent / "hRH3WKA2.pt"
     seed = load_checkpoint(str(seed_path))
-    assert seed["env_config"]["heading_observation"] is True and seed["iteration"] == 5829
+    assert seed["env_config"]["heading_observation"] is True and seed["iteration"] == 6196
     assert seed["env_config"]["muscle_refinement_steps"] == 30
     assert seed["env_config"]["muscle_refinement_leg_weight"] == 3.0
     assert seed["env_config"]["pose_knee_weight"] == 4.0
@@ -537,8 +537,8 @@ def test_a_run_continues_the_candidate_hRH3WKA_from_its_weights(tmp_path):
     assert seed["env_config"]["reference_velocity_damping_joints"] == "knees"
     cli.main(["train", "--device", "cpu", "--envs", "2", "--minutes", "0.02", "--steps-per-env", "2",
               "--muscle-buffer", "100", "--no-progress", "--freeze-muscles", "--learning-rate", "1e-4",
-              "--init-from", str(seed_path), "--run", str(tmp_path / "hRH3WKA")])
-    continued = load_checkpoint(str(tmp_path / "hRH3WKA" / "policy.pt"))
+              "--init-from", str(seed_path), "--run", str(tmp_path / "hRH3WKA2")])
+    continued = load_checkpoint(str(tmp_path / "hRH3WKA2" / "policy.pt"))
     assert continued["num_obs"] == seed["num_obs"]
     assert all(continued["env_config"][key] == value for key, value in seed["env_config"].items())
     assert continued["iteration"] > seed["iteration"]
