@@ -519,14 +519,14 @@ def test_a_run_from_a_policy_file_keeps_its_observation_and_options_unless_told_
     assert fresh["env_config"]["pose_weight"] == 3  # the file's other options
 
 
-def test_a_run_continues_the_candidate_hRH3WKA2_from_its_weights(tmp_path):
-    """assets/policy/hRH3WKA2.pt is what a later session continues run hRH3WKA2 from (its checkpoint does not outlast
+def test_a_run_continues_the_shipped_run_hRH3WKA2_from_its_weights(tmp_path):
+    """The shipped file, run hRH3WKA2's, is what a later session continues that run from (its checkpoint does not outlast
     a session): a run from it observes the heading, refines the muscles with the legs' sagittal DoFs weighted 3,
     counts the knees 4 times and the ankles 3 times in the pose term and leads the knees' PD targets by half the
     reference's velocity as hRH3WKA2 did, at its iteration count and anatomy level."""
     from gaitwarp.learn.checkpoint import load_checkpoint
 
-    seed_path = cli.SHIPPED_POLICY.parent / "hRH3WKA2.pt"
+    seed_path = cli.SHIPPED_POLICY
     seed = load_checkpoint(str(seed_path))
     assert seed["env_config"]["heading_observation"] is True and seed["iteration"] == 6196
     assert seed["env_config"]["muscle_refinement_steps"] == 30

@@ -10,8 +10,8 @@ strides of both feet are pooled.
 A simulated walk also has its feet's true initial contacts (:func:`initial_contacts` on
 :func:`foot_heights`): the instant clinical gait curves, the normative band's among them, start from. On the
 simulated talus Zeni's rule fires before the foot reaches the ground: a median 20 ms for run h's
-healthy walk, 15 ms for run hRH3K2's, the shipped one (``heel_strike_to_initial_contact_s`` in
-reports/policy_eval_h.json and policy_eval.json).
+healthy walk, 15 ms for run hRH3K2's, 11 ms for run hRH3WKA2's, the shipped one
+(``heel_strike_to_initial_contact_s`` in reports/policy_eval_h.json, policy_eval_hRH3K2.json and policy_eval.json).
 """
 
 from __future__ import annotations
