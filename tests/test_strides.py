@@ -123,6 +123,17 @@ def test_cycle_phase_leaves_out_a_stride_that_is_not_one_cycle():
         cycle_phase(np.array([0.45, np.nan, 1.48]), frames, RATE)
 
 
+def test_stance_shares_leave_out_a_stride_that_is_not_one_cycle():
+    """cycle_phase's rule on the contacts: a landing 0.03 s into the walk, 0.42 s before the first whole cycle's,
+    with a lift between, gives no share; the whole cycles give theirs."""
+    contacts = np.array([0.45, 1.48, 2.51, 3.54])
+    offs = contacts + 0.6
+    whole = stance_shares(contacts, offs)
+    np.testing.assert_allclose(whole, np.full(3, 0.6 / 1.03))
+    np.testing.assert_array_equal(stance_shares(np.concatenate([[0.03], contacts]), np.concatenate([[0.2], offs])),
+                                  whole)
+
+
 def test_stride_cycle_angles_are_the_cycle_binned_at_its_known_phase(spec, reference):
     """The reference walked for 4 s: its curves from the strikes measured on it against the same frames binned
     at their phase known by construction (from the cycle's right heel strike). At 120 Hz, so that a cycle's

@@ -9,9 +9,8 @@ strides of both feet are pooled.
 
 A simulated walk also has its feet's true initial contacts (:func:`initial_contacts` on
 :func:`foot_heights`): the instant clinical gait curves, the normative band's among them, start from. On the
-simulated talus Zeni's rule fires before the foot reaches the ground: a median 20 ms for run h's
-healthy walk, 15 ms for run hRH3K2's, 11 ms for run hRH3WKA2's, the shipped one
-(``heel_strike_to_initial_contact_s`` in reports/policy_eval_h.json, policy_eval_hRH3K2.json and policy_eval.json).
+simulated talus Zeni's rule fires before the foot reaches the ground: a median 11 to 20 ms on the healthy
+walks of the runs evaluated so far (``heel_strike_to_initial_contact_s`` in reports/policy_eval*.json).
 """
 
 from __future__ import annotations
@@ -135,25 +134,36 @@ def foot_offs(foot_height: np.ndarray, frame_rate: float, *, contact_height: flo
     return np.array(offs)
 
 
-def stance_shares(contacts: np.ndarray, offs: np.ndarray) -> np.ndarray:
-    """Share of each gait cycle one foot spends on the ground, from its :func:`initial_contacts` and
-    :func:`foot_offs` [s]: for each two successive contacts with exactly one foot-off between them, (off -
-    contact) / (next contact - contact); [K] (about 0.6 in typically developing walkers at free speed, the
-    normative band's toe-off at 62 %)."""
-    contacts, offs = np.asarray(contacts, dtype=np.float64), np.asarray(offs, dtype=np.float64)
-    shares = []
-    for start, end in zip(contacts[:-1], contacts[1:]):
-        between = offs[(offs > start) & (offs < end)]
-        if len(between) == 1:
-            shares.append((between[0] - start) / (end - start))
-    return np.array(shares)
-
-
 STRIDE_DURATION_TOLERANCE = 0.25
 """A stride whose duration is off its walk's median stride duration by more than this share is not one gait
-cycle: :func:`cycle_phase` leaves it out. A body started mid-cycle with its foot in the air lands a frame in, and
-that contact's "stride" to the next lasts 0.43 to 0.49 s of a 1.03 s cycle (two of four healthy bodies walked by
-run hRH3WKA in a probe; reports/policy_training.md, Session 56)."""
+cycle: :func:`cycle_phase` and :func:`stance_shares` leave it out. A body started mid-cycle with its foot in the
+air lands a frame in, and that contact's "stride" to the next lasts 0.43 to 0.49 s of a 1.03 s cycle (two of four
+healthy bodies walked by run hRH3WKA in a probe; reports/policy_training.md, Session 56)."""
+
+
+def _whole_strides(strikes: np.ndarray) -> np.ndarray:
+    """Which strides between successive ``strikes`` [s] (ascending) are one gait cycle, [strikes - 1] bool: in a
+    walk of three strides or more, those within :data:`STRIDE_DURATION_TOLERANCE` of the median duration; of two,
+    neither tells which is the cycle, so both."""
+    duration = np.diff(strikes)
+    if duration.size < 3:
+        return np.ones(duration.size, bool)
+    typical = np.median(duration)
+    return np.abs(duration - typical) <= STRIDE_DURATION_TOLERANCE * typical
+
+
+def stance_shares(contacts: np.ndarray, offs: np.ndarray) -> np.ndarray:
+    """Share of each gait cycle one foot spends on the ground, from its :func:`initial_contacts` and
+    :func:`foot_offs` [s]: for each two successive contacts that are one cycle apart (:func:`cycle_phase`'s
+    rule) with exactly one foot-off between them, (off - contact) / (next contact - contact); [K] (about 0.6 in
+    typically developing walkers at free speed, the normative band's toe-off at 62 %)."""
+    contacts, offs = np.asarray(contacts, dtype=np.float64), np.asarray(offs, dtype=np.float64)
+    shares = []
+    for start, end, whole in zip(contacts[:-1], contacts[1:], _whole_strides(contacts)):
+        between = offs[(offs > start) & (offs < end)]
+        if whole and len(between) == 1:
+            shares.append((between[0] - start) / (end - start))
+    return np.array(shares)
 
 
 def cycle_phase(heel_strike: np.ndarray, frames: int, frame_rate: float) -> np.ndarray:
@@ -168,13 +178,8 @@ def cycle_phase(heel_strike: np.ndarray, frames: int, frame_rate: float) -> np.n
         raise ValueError(f"heel_strike must be finite [s], got {strikes[~np.isfinite(strikes)][:3]}")
     times = np.arange(frames) / frame_rate
     cycle = np.searchsorted(strikes, times, side="right") - 1  # the last strike at or before each frame
-    duration = np.diff(strikes)  # [strikes - 1]
-    whole = np.ones(duration.size, bool)  # of two strides neither tells which is the cycle: both stay
-    if duration.size >= 3:
-        typical = np.median(duration)
-        whole = np.abs(duration - typical) <= STRIDE_DURATION_TOLERANCE * typical
     inside = (cycle >= 0) & (cycle < len(strikes) - 1)
-    inside[inside] = whole[cycle[inside]]
+    inside[inside] = _whole_strides(strikes)[cycle[inside]]
     phase = np.full(frames, np.nan)
     start, end = strikes[cycle[inside]], strikes[cycle[inside] + 1]
     phase[inside] = (times[inside] - start) / (end - start)
