@@ -486,12 +486,7 @@ def test_a_run_from_a_policy_file_keeps_its_observation_and_options_unless_told_
 
     args = ["train", "--device", "cpu", "--envs", "2", "--minutes", "0.02", "--steps-per-env", "2",
             "--muscle-buffer", "100", "--muscle-warmup", "2", "--no-progress", "--freeze-muscles"]
-    shipped = load_checkpoint(str(cli.SHIPPED_POLICY))
-    cli.main(args + ["--init-from", str(cli.SHIPPED_POLICY), "--run", str(tmp_path / "shipped")])
-    continued = load_checkpoint(str(tmp_path / "shipped" / "policy.pt"))
-    assert continued["num_obs"] == shipped["num_obs"] and continued["iteration"] > shipped["iteration"]
-    assert all(continued["env_config"][key] == value for key, value in shipped["env_config"].items())
-
+    # The shipped file continued from its weights keeps its observation and options: the next test.
     cli.main(args + ["--init-from", str(cli.SHIPPED_POLICY), "--init-muscles-only", "--env", "heading_observation=false",
                      "--env", "pose_weight=3", "--run", str(tmp_path / "narrow")])
     narrow_path = str(tmp_path / "narrow" / "policy.pt")
